@@ -1,0 +1,339 @@
+//! Matrix kernels for the patch hot path, separate from the code that chooses them.
+//!
+//! Every weight matrix `W` (`[out, in]`, PyTorch layout) is packed once at load into
+//! [`PackedMatrix`]: panels of 16 output columns, each panel `[in][16]` contiguous and
+//! 64-byte aligned, so a micro-kernel streams one panel with aligned vector loads and
+//! computes `Y = X W^T` for a block of rows of `X` (`[rows, in]`, row-major).
+//!
+//! The kernel is chosen once ([`Kernel::detect`]), never per call: AVX-512F where the
+//! CPU has it, otherwise a portable kernel (compiled for AVX2+FMA when available, else
+//! the baseline target). No kernel allocates.
+
+mod avx512;
+mod portable;
+
+/// Output columns per packed panel (one AVX-512 register of f32).
+pub const PANEL: usize = 16;
+
+/// One 64-byte aligned lane of a packed panel.
+#[derive(Clone, Copy, Default)]
+#[repr(C, align(64))]
+pub struct Lane(pub [f32; PANEL]);
+
+/// A weight matrix `[out, in]` packed into 16-column panels for `Y = X W^T`.
+pub struct PackedMatrix {
+    out_dim: usize,
+    in_dim: usize,
+    /// `panels * in_dim` lanes; lane `p * in_dim + k` holds `W[p*16 .. p*16+16][k]`.
+    lanes: Vec<Lane>,
+}
+
+impl PackedMatrix {
+    /// Packs a row-major `[out_dim, in_dim]` matrix; columns past `out_dim` are zero.
+    ///
+    /// # Panics
+    /// If `weights.len() != out_dim * in_dim` (callers validate shapes first).
+    pub fn pack(weights: &[f32], out_dim: usize, in_dim: usize) -> Self {
+        assert_eq!(
+            weights.len(),
+            out_dim * in_dim,
+            "pack: caller checks the shape"
+        );
+        let panels = out_dim.div_ceil(PANEL);
+        let mut lanes = vec![Lane::default(); panels * in_dim];
+        for (o, row) in weights
+            .chunks_exact(in_dim.max(1))
+            .enumerate()
+            .take(out_dim)
+        {
+            let (p, c) = (o / PANEL, o % PANEL);
+            for (k, &w) in row.iter().enumerate() {
+                lanes[p * in_dim + k].0[c] = w;
+            }
+        }
+        Self {
+            out_dim,
+            in_dim,
+            lanes,
+        }
+    }
+
+    /// Number of output columns (`out` of the `[out, in]` weight).
+    pub fn out_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    /// Number of input columns (`in` of the `[out, in]` weight).
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    /// Number of 16-column panels.
+    pub fn panels(&self) -> usize {
+        self.out_dim.div_ceil(PANEL)
+    }
+
+    /// Panel `p` as `in_dim` lanes.
+    fn panel(&self, p: usize) -> &[Lane] {
+        &self.lanes[p * self.in_dim..(p + 1) * self.in_dim]
+    }
+
+    /// Element `W[o][k]` (for tests and slow paths).
+    pub fn get(&self, o: usize, k: usize) -> f32 {
+        self.lanes[(o / PANEL) * self.in_dim + k].0[o % PANEL]
+    }
+}
+
+/// The gate and up weights of a SwiGLU layer (`[hidden, in]` each) packed as one stream:
+/// panel `2p` is gate panel `p` and panel `2p + 1` is up panel `p`, so a tile that needs
+/// both reads one contiguous region.
+pub struct PackedGateUp {
+    hidden_dim: usize,
+    interleaved: PackedMatrix,
+}
+
+impl PackedGateUp {
+    /// Packs row-major `gate` and `up`, both `[hidden_dim, in_dim]`.
+    ///
+    /// # Panics
+    /// If a slice length is not `hidden_dim * in_dim` (callers validate shapes first).
+    pub fn pack(gate: &[f32], up: &[f32], hidden_dim: usize, in_dim: usize) -> Self {
+        assert!(gate.len() == hidden_dim * in_dim && up.len() == gate.len());
+        let panels = hidden_dim.div_ceil(PANEL);
+        let mut rows = vec![0.0f32; 2 * panels * PANEL * in_dim];
+        for o in 0..hidden_dim {
+            let (p, c) = (o / PANEL, o % PANEL);
+            let src = o * in_dim..(o + 1) * in_dim;
+            let g = (2 * p * PANEL + c) * in_dim;
+            let u = ((2 * p + 1) * PANEL + c) * in_dim;
+            rows[g..g + in_dim].copy_from_slice(&gate[src.clone()]);
+            rows[u..u + in_dim].copy_from_slice(&up[src]);
+        }
+        Self {
+            hidden_dim,
+            interleaved: PackedMatrix::pack(&rows, 2 * panels * PANEL, in_dim),
+        }
+    }
+
+    /// Width of the hidden layer (`d_e`).
+    pub fn hidden_dim(&self) -> usize {
+        self.hidden_dim
+    }
+
+    /// Width of the input (`d`).
+    pub fn in_dim(&self) -> usize {
+        self.interleaved.in_dim
+    }
+
+    /// Gate weight `[o][k]` (for tests and slow paths).
+    pub fn gate(&self, o: usize, k: usize) -> f32 {
+        self.interleaved
+            .get((2 * (o / PANEL)) * PANEL + o % PANEL, k)
+    }
+
+    /// Up weight `[o][k]` (for tests and slow paths).
+    pub fn up(&self, o: usize, k: usize) -> f32 {
+        self.interleaved
+            .get((2 * (o / PANEL) + 1) * PANEL + o % PANEL, k)
+    }
+
+    /// Gate and up panel `p`.
+    fn panels(&self, p: usize) -> (&[Lane], &[Lane]) {
+        (
+            self.interleaved.panel(2 * p),
+            self.interleaved.panel(2 * p + 1),
+        )
+    }
+}
+
+/// Which micro-kernel family runs the GEMMs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// AVX-512F micro-kernels (10 rows x 32 columns per tile), FMA with broadcast loads.
+    Avx512,
+    /// The portable loops compiled for AVX2+FMA.
+    Avx2,
+    /// Portable Rust loops the compiler vectorises for the baseline target.
+    Portable,
+}
+
+impl Kernel {
+    /// The fastest kernel this CPU supports; `FAILPATCH_KERNEL=portable` forces the
+    /// portable one (read once, at load).
+    pub fn detect() -> Self {
+        if std::env::var("FAILPATCH_KERNEL").is_ok_and(|v| v == "portable") {
+            return Kernel::Portable;
+        }
+        [Kernel::Avx512, Kernel::Avx2]
+            .into_iter()
+            .find(|k| k.is_supported())
+            .unwrap_or(Kernel::Portable)
+    }
+
+    /// Whether this CPU can run the kernel.
+    pub fn is_supported(self) -> bool {
+        match self {
+            Kernel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Kernel::Avx512 | Kernel::Avx2 => false,
+        }
+    }
+
+    /// A short name for logs and benchmark tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx512 => "avx512f",
+            Kernel::Avx2 => "avx2-fma",
+            Kernel::Portable => "portable",
+        }
+    }
+
+    /// `out[r][o] = sum_k x[r][k] * W[o][k] (+ bias[o])` for `rows` rows.
+    ///
+    /// `x` has row stride `w.in_dim()`, `out` row stride `w.out_dim()`.
+    ///
+    /// # Panics
+    /// If a slice is shorter than `rows` rows (callers size scratch at load).
+    pub fn matmul(
+        self,
+        x: &[f32],
+        rows: usize,
+        w: &PackedMatrix,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        assert!(x.len() >= rows * w.in_dim && out.len() >= rows * w.out_dim);
+        assert!(bias.is_none_or(|b| b.len() == w.out_dim));
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Avx512` is only used after `is_supported` (see `detect`/`Reb::load`),
+            // and the slice lengths are checked above.
+            Kernel::Avx512 => unsafe { avx512::matmul(x, rows, w, bias, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above, for AVX2 and FMA.
+            Kernel::Avx2 => unsafe { portable::matmul_avx2(x, rows, w, bias, out) },
+            _ => portable::matmul(x, rows, w, bias, out),
+        }
+    }
+
+    /// The fused SwiGLU hidden layer: `out[r][j] = SiLU(x_r . gate_j) * (x_r . up_j)`.
+    ///
+    /// `x` has row stride `w.in_dim()`; `out` has row stride `w.hidden_dim()`.
+    ///
+    /// # Panics
+    /// If a slice is too short.
+    pub fn swiglu(self, x: &[f32], rows: usize, w: &PackedGateUp, out: &mut [f32]) {
+        assert!(x.len() >= rows * w.in_dim() && out.len() >= rows * w.hidden_dim);
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `matmul`.
+            Kernel::Avx512 => unsafe { avx512::swiglu(x, rows, w, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `matmul`.
+            Kernel::Avx2 => unsafe { portable::swiglu_avx2(x, rows, w, out) },
+            _ => portable::swiglu(x, rows, w, out),
+        }
+    }
+}
+
+/// `SiLU(g) = g * sigmoid(g)`, the scalar definition every kernel must match.
+#[inline]
+pub fn silu(g: f32) -> f32 {
+    g / (1.0 + (-g).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(seed: &mut u64) -> f32 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+    }
+
+    fn naive(x: &[f32], rows: usize, w: &[f32], out_dim: usize, in_dim: usize) -> Vec<f64> {
+        let mut y = vec![0.0; rows * out_dim];
+        for r in 0..rows {
+            for o in 0..out_dim {
+                y[r * out_dim + o] = (0..in_dim)
+                    .map(|k| x[r * in_dim + k] as f64 * w[o * in_dim + k] as f64)
+                    .sum();
+            }
+        }
+        y
+    }
+
+    fn kernels() -> Vec<Kernel> {
+        [Kernel::Avx512, Kernel::Avx2, Kernel::Portable]
+            .into_iter()
+            .filter(|k| k.is_supported())
+            .collect()
+    }
+
+    #[test]
+    fn matmul_matches_naive_on_ragged_shapes() {
+        let mut seed = 7;
+        for &(rows, out_dim, in_dim) in &[
+            (1, 1, 1),
+            (3, 17, 5),
+            (10, 32, 64),
+            (13, 47, 33),
+            (50, 80, 96),
+        ] {
+            let x: Vec<f32> = (0..rows * in_dim).map(|_| lcg(&mut seed)).collect();
+            let w: Vec<f32> = (0..out_dim * in_dim).map(|_| lcg(&mut seed)).collect();
+            let bias: Vec<f32> = (0..out_dim).map(|_| lcg(&mut seed)).collect();
+            let packed = PackedMatrix::pack(&w, out_dim, in_dim);
+            let want = naive(&x, rows, &w, out_dim, in_dim);
+            for kernel in kernels() {
+                let mut out = vec![f32::NAN; rows * out_dim];
+                kernel.matmul(&x, rows, &packed, Some(&bias), &mut out);
+                for (i, (&got, &want)) in out.iter().zip(&want).enumerate() {
+                    let want = want + bias[i % out_dim] as f64;
+                    assert!(
+                        (got as f64 - want).abs() < 1e-5,
+                        "{kernel:?} {rows}x{out_dim}x{in_dim} at {i}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn swiglu_matches_scalar_definition() {
+        let mut seed = 11;
+        for &(rows, hidden, in_dim) in &[(1, 3, 4), (10, 16, 16), (12, 40, 24), (50, 70, 64)] {
+            let x: Vec<f32> = (0..rows * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
+            let g: Vec<f32> = (0..hidden * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
+            let u: Vec<f32> = (0..hidden * in_dim).map(|_| lcg(&mut seed)).collect();
+            let packed = PackedGateUp::pack(&g, &u, hidden, in_dim);
+            assert_eq!(packed.gate(hidden - 1, 2), g[(hidden - 1) * in_dim + 2]);
+            assert_eq!(packed.up(hidden - 1, 1), u[(hidden - 1) * in_dim + 1]);
+            let (gw, uw) = (
+                naive(&x, rows, &g, hidden, in_dim),
+                naive(&x, rows, &u, hidden, in_dim),
+            );
+            for kernel in kernels() {
+                let mut out = vec![f32::NAN; rows * hidden];
+                kernel.swiglu(&x, rows, &packed, &mut out);
+                for i in 0..rows * hidden {
+                    let want = gw[i] / (1.0 + (-gw[i]).exp()) * uw[i];
+                    let got = out[i] as f64;
+                    assert!(
+                        (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        "{kernel:?} at {i}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}

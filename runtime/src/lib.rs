@@ -1,0 +1,19 @@
+//! failpatch: FailPatch's Residual Expert Bank (REB) for frozen VLA policies, on CPU.
+//!
+//! Load a REB ([`Reb::load`], contract 1), create one [`Patcher`] per thread, and call
+//! [`Patcher::patch`] on each denoising step's action hidden states: it routes the chunk
+//! (Null or one of K experts, Top-1), applies the expert residual and the frozen `W_v`,
+//! without allocating.
+
+pub mod kernels;
+pub mod latency;
+pub mod reb;
+pub mod tensor_file;
+
+pub use reb::{
+    LoadError, PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Reb, RebDims,
+    RouteMode,
+};
+
+/// The crate version, as reported by `fp_version()` and `failpatch --version`.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,137 @@
+//! The Residual Expert Bank: weights, router, experts and the Top-1 patch.
+//!
+//! The math is FAILPATCH.md, inference steps 1-5: mean-pool the chunk's action hidden
+//! states, LayerNorm, router logits and softmax, Top-1 route (ties to the lowest index,
+//! route 0 is the parameter-free Null route), the selected SwiGLU expert on every row
+//! with residual scale `s`, then the frozen projection `W_v`.
+
+mod init;
+mod load;
+mod patcher;
+
+pub use init::{encode, InitError, InitOptions, NamedTensor, WeightDtype};
+pub use load::{LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
+pub use patcher::{
+    PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, RouteMode, MAX_ROUTES,
+};
+
+use crate::kernels::{Kernel, PackedGateUp, PackedMatrix};
+
+/// The dimensions of a REB, derived from its tensor shapes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RebDims {
+    /// `d`: width of the action hidden states.
+    pub hidden_dim: usize,
+    /// `d_e`: expert bottleneck width.
+    pub expert_dim: usize,
+    /// `K`: number of experts (routes are `0..=K`, route 0 is Null).
+    pub num_experts: usize,
+    /// `A`: output width of `action_proj` (`W_v`); 0 when the file has none.
+    pub action_dim: usize,
+}
+
+impl RebDims {
+    /// Number of routes, `K + 1`.
+    pub fn num_routes(&self) -> usize {
+        self.num_experts + 1
+    }
+
+    /// Parameters in the experts: `K * 3 * d * d_e`.
+    pub fn expert_params(&self) -> usize {
+        self.num_experts * 3 * self.hidden_dim * self.expert_dim
+    }
+
+    /// Parameters in the router: LayerNorm `2d` plus the `(K+1) x d` projection and bias.
+    pub fn router_params(&self) -> usize {
+        2 * self.hidden_dim + self.num_routes() * (self.hidden_dim + 1)
+    }
+
+    /// Parameters of the frozen projection copied into the file (`A * d + A`).
+    pub fn action_proj_params(&self) -> usize {
+        self.action_dim * (self.hidden_dim + 1)
+    }
+}
+
+/// Scalars from the file's metadata.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RebConfig {
+    /// LayerNorm epsilon (`layer_norm_eps`, default 1e-5).
+    pub layer_norm_eps: f32,
+    /// Residual scale `s` (`residual_scale`, default 1.0).
+    pub residual_scale: f32,
+}
+
+/// Name, stored dtype and shape of one tensor of the file, for `inspect`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TensorSummary {
+    /// Tensor name.
+    pub name: String,
+    /// Dtype as stored in the file (F32, BF16, F16).
+    pub dtype: String,
+    /// Shape as stored.
+    pub shape: Vec<usize>,
+}
+
+/// The router: LayerNorm on the pooled `h`, then `(K+1) x d` logits.
+pub(crate) struct Router {
+    pub(crate) norm_weight: Vec<f32>,
+    pub(crate) norm_bias: Vec<f32>,
+    /// Row-major `[K+1, d]`.
+    pub(crate) proj_weight: Vec<f32>,
+    pub(crate) proj_bias: Vec<f32>,
+}
+
+/// One SwiGLU expert, packed for the kernels.
+pub(crate) struct Expert {
+    pub(crate) gate_up: PackedGateUp,
+    pub(crate) down: PackedMatrix,
+}
+
+/// A loaded Residual Expert Bank. Immutable and thread-safe: share it (e.g. in an
+/// `Arc`) between the per-thread [`Patcher`]s that hold the scratch buffers.
+pub struct Reb {
+    dims: RebDims,
+    config: RebConfig,
+    pub(crate) router: Router,
+    pub(crate) experts: Vec<Expert>,
+    /// `W_v` packed `[A, d]` and `b_v` `[A]`, when the file carries `action_proj`.
+    pub(crate) action_proj: Option<(PackedMatrix, Vec<f32>)>,
+    tensors: Vec<TensorSummary>,
+    kernel: Kernel,
+}
+
+impl Reb {
+    /// The dimensions derived from the file.
+    pub fn dims(&self) -> RebDims {
+        self.dims
+    }
+
+    /// The metadata scalars (eps, residual scale).
+    pub fn config(&self) -> RebConfig {
+        self.config
+    }
+
+    /// The tensors of the file in load order, with their stored dtypes and shapes.
+    pub fn tensors(&self) -> &[TensorSummary] {
+        &self.tensors
+    }
+
+    /// The kernel chosen for this CPU at load.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Switches to another kernel (e.g. the portable one, to compare). Returns false and
+    /// keeps the current one when the CPU does not support `kernel`.
+    pub fn set_kernel(&mut self, kernel: Kernel) -> bool {
+        if kernel.is_supported() {
+            self.kernel = kernel;
+        }
+        self.kernel == kernel
+    }
+
+    /// Whether the file carries the frozen projection `W_v` (`action_proj`).
+    pub fn has_action_proj(&self) -> bool {
+        self.action_proj.is_some()
+    }
+}

@@ -1,0 +1,433 @@
+//! The Top-1 patch of one chunk's action hidden states (FAILPATCH.md, steps 1-5).
+//!
+//! A [`Patcher`] owns scratch for up to `max_rows` rows, allocated in [`Patcher::new`],
+//! so [`Patcher::patch`] performs no heap allocation and no syscall. It belongs to one
+//! thread at a time; the [`Reb`] it reads is shared.
+
+use super::Reb;
+use std::sync::Arc;
+
+/// Size of the fixed route-probability arrays (contracts 3 and 4): K + 1 <= 16.
+pub const MAX_ROUTES: usize = 16;
+
+/// How the route is chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RouteMode {
+    /// The router's Top-1 choice (the FailPatch inference rule).
+    Top1,
+    /// Always the Null route: the base policy, with the router still evaluated.
+    Null,
+    /// Always expert `r` (1..=K), for benchmarks and ablations.
+    Expert(u32),
+}
+
+/// Options fixed when a [`Patcher`] is created.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PatcherOptions {
+    /// Most rows (`H`) one call may patch; scratch is sized for it.
+    pub max_rows: usize,
+    /// Inference-time guard: clamp each row's `||dZ_t||` to this value (off when None).
+    pub max_patch_norm: Option<f32>,
+    /// How the route is chosen.
+    pub route_mode: RouteMode,
+}
+
+impl Default for PatcherOptions {
+    fn default() -> Self {
+        Self {
+            max_rows: 50,
+            max_patch_norm: None,
+            route_mode: RouteMode::Top1,
+        }
+    }
+}
+
+/// Why a [`Patcher`] could not be created.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PatcherError {
+    /// `max_rows` was 0.
+    #[error("max_rows must be at least 1")]
+    ZeroRows,
+    /// `max_patch_norm` was not a finite positive number.
+    #[error("max_patch_norm must be a finite number > 0, got {0}")]
+    InvalidMaxPatchNorm(f32),
+    /// A forced route does not exist in this REB.
+    #[error("route {route} does not exist: this REB has experts 1..={num_experts}")]
+    InvalidRoute {
+        /// The route asked for.
+        route: u32,
+        /// The number of experts.
+        num_experts: usize,
+    },
+}
+
+/// Why one patch call was rejected. Outputs are untouched whenever this is returned.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PatchError {
+    /// `rows` is 0 or above the patcher's `max_rows`.
+    #[error("rows = {rows} is outside 1..={max_rows}")]
+    RowsOutOfRange {
+        /// Rows given.
+        rows: usize,
+        /// The patcher's limit.
+        max_rows: usize,
+    },
+    /// The row width is not the REB's hidden width.
+    #[error("hidden width {found} does not match the REB's hidden_dim {expected}")]
+    WidthMismatch {
+        /// The REB's `d`.
+        expected: usize,
+        /// The width given.
+        found: usize,
+    },
+    /// The hidden-state slice does not hold `rows * dim` values.
+    #[error("hidden states hold {found} values, expected rows * dim = {expected}")]
+    HiddenLength {
+        /// `rows * dim`.
+        expected: usize,
+        /// The slice length.
+        found: usize,
+    },
+    /// A hidden state is NaN or infinite.
+    #[error("hidden state at row {row}, column {col} is not finite ({value})")]
+    NonFiniteHidden {
+        /// Row index.
+        row: usize,
+        /// Column index.
+        col: usize,
+        /// The value.
+        value: f32,
+    },
+    /// The hidden states are finite but so large that their mean overflows f32.
+    #[error("hidden states are too large: their mean over rows overflows f32")]
+    HiddenOverflow,
+    /// An action output was requested but the REB has no `action_proj`.
+    #[error("an action output was requested but the REB carries no action_proj (W_v)")]
+    NoActionProjection,
+    /// The action output does not hold `rows * action_dim` values.
+    #[error("action output holds {found} values, expected rows * action_dim = {expected}")]
+    ActionLength {
+        /// `rows * A`.
+        expected: usize,
+        /// The slice length.
+        found: usize,
+    },
+    /// The patched-hidden output does not hold `rows * dim` values.
+    #[error("patched hidden output holds {found} values, expected rows * dim = {expected}")]
+    HiddenOutLength {
+        /// `rows * d`.
+        expected: usize,
+        /// The slice length.
+        found: usize,
+    },
+}
+
+/// What one patch call did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PatchInfo {
+    /// The route applied: 0 = Null, r >= 1 = `experts.{r}`.
+    pub route: u32,
+    /// Number of valid entries in `probs` (K + 1).
+    pub num_routes: u32,
+    /// Router probabilities `p_0..p_K`; entries past `num_routes` are 0.
+    pub probs: [f32; MAX_ROUTES],
+    /// Rows whose `||dZ_t||` the `max_patch_norm` guard clamped.
+    pub clamped_rows: u32,
+    /// The largest `||dZ_t||` before clamping (0 on the Null route).
+    pub max_delta_norm: f32,
+}
+
+/// Applies the REB's Top-1 patch; owns the scratch, so one per thread.
+pub struct Patcher {
+    reb: Arc<Reb>,
+    options: PatcherOptions,
+    /// Column sums, then the pooled `h` (`d`).
+    pooled: Vec<f32>,
+    /// `LN(h)` (`d`).
+    normed: Vec<f32>,
+    /// The expert's SwiGLU layer (`max_rows * d_e`).
+    expert_hidden: Vec<f32>,
+    /// `dZ` (`max_rows * d`).
+    delta: Vec<f32>,
+    /// `Z'` when the caller does not ask for it (`max_rows * d`).
+    patched: Vec<f32>,
+}
+
+impl Patcher {
+    /// A patcher with default options and room for `max_rows` rows.
+    pub fn new(reb: Arc<Reb>, max_rows: usize) -> Result<Self, PatcherError> {
+        Self::with_options(
+            reb,
+            PatcherOptions {
+                max_rows,
+                ..PatcherOptions::default()
+            },
+        )
+    }
+
+    /// A patcher with explicit options; all scratch is allocated here.
+    pub fn with_options(reb: Arc<Reb>, options: PatcherOptions) -> Result<Self, PatcherError> {
+        if options.max_rows == 0 {
+            return Err(PatcherError::ZeroRows);
+        }
+        if let Some(n) = options.max_patch_norm {
+            if !(n.is_finite() && n > 0.0) {
+                return Err(PatcherError::InvalidMaxPatchNorm(n));
+            }
+        }
+        let dims = reb.dims();
+        if let RouteMode::Expert(route) = options.route_mode {
+            if route == 0 || route as usize > dims.num_experts {
+                return Err(PatcherError::InvalidRoute {
+                    route,
+                    num_experts: dims.num_experts,
+                });
+            }
+        }
+        let (rows, d) = (options.max_rows, dims.hidden_dim);
+        Ok(Self {
+            pooled: vec![0.0; d],
+            normed: vec![0.0; d],
+            expert_hidden: vec![0.0; rows * dims.expert_dim],
+            delta: vec![0.0; rows * d],
+            patched: vec![0.0; rows * d],
+            reb,
+            options,
+        })
+    }
+
+    /// The REB this patcher applies.
+    pub fn reb(&self) -> &Arc<Reb> {
+        &self.reb
+    }
+
+    /// The options it was created with.
+    pub fn options(&self) -> PatcherOptions {
+        self.options
+    }
+
+    /// Patches `rows` x `dim` hidden states `Z` (row-major).
+    ///
+    /// Writes `v = Z' W_v^T + b_v` (`rows * A`) to `action_out` and `Z'` (`rows * d`) to
+    /// `hidden_out` when given. Allocation-free. On error nothing is written.
+    pub fn patch(
+        &mut self,
+        hidden: &[f32],
+        rows: usize,
+        dim: usize,
+        action_out: Option<&mut [f32]>,
+        hidden_out: Option<&mut [f32]>,
+    ) -> Result<PatchInfo, PatchError> {
+        let reb = &*self.reb;
+        let dims = reb.dims();
+        let d = dims.hidden_dim;
+        self.validate(
+            hidden,
+            rows,
+            dim,
+            action_out.as_deref(),
+            hidden_out.as_deref(),
+        )?;
+
+        // Step 1: h = mean over rows (the column sums also screen for NaN/Inf).
+        let pooled = &mut self.pooled[..];
+        pooled.copy_from_slice(&hidden[..d]);
+        for row in hidden[d..rows * d].chunks_exact(d) {
+            for (p, &z) in pooled.iter_mut().zip(row) {
+                *p += z;
+            }
+        }
+        if pooled.iter().any(|p| !p.is_finite()) {
+            return Err(first_non_finite(hidden, d).unwrap_or(PatchError::HiddenOverflow));
+        }
+        let inv_rows = 1.0 / rows as f32;
+        pooled.iter_mut().for_each(|p| *p *= inv_rows);
+
+        // Steps 2-3: router probabilities and the Top-1 route.
+        let mut info = route(reb, pooled, &mut self.normed, self.options.route_mode);
+
+        // Step 4: Z' = Z + s * dZ with the selected expert (Null: Z' = Z).
+        let patched: &[f32] = if info.route == 0 {
+            if let Some(out) = hidden_out {
+                out.copy_from_slice(&hidden[..rows * d]);
+            }
+            &hidden[..rows * d]
+        } else {
+            let expert = &reb.experts[info.route as usize - 1];
+            let kernel = reb.kernel();
+            kernel.swiglu(hidden, rows, &expert.gate_up, &mut self.expert_hidden);
+            kernel.matmul(
+                &self.expert_hidden,
+                rows,
+                &expert.down,
+                None,
+                &mut self.delta,
+            );
+            let dest = match hidden_out {
+                Some(out) => out,
+                None => &mut self.patched[..rows * d],
+            };
+            let scale = reb.config().residual_scale;
+            let limit = self.options.max_patch_norm;
+            for ((z_out, z), dz) in dest
+                .chunks_exact_mut(d)
+                .zip(hidden.chunks_exact(d))
+                .zip(self.delta.chunks_exact(d))
+            {
+                let norm = dz.iter().map(|v| v * v).sum::<f32>().sqrt();
+                info.max_delta_norm = info.max_delta_norm.max(norm);
+                let clamp = match limit {
+                    Some(max) if norm > max => {
+                        info.clamped_rows += 1;
+                        max / norm
+                    }
+                    _ => 1.0,
+                };
+                let s = scale * clamp;
+                for ((o, &z), &dz) in z_out.iter_mut().zip(z).zip(dz) {
+                    *o = z + s * dz;
+                }
+            }
+            dest
+        };
+
+        // Step 5: v = Z' W_v^T + b_v.
+        if let (Some(out), Some((w_v, b_v))) = (action_out, reb.action_proj.as_ref()) {
+            reb.kernel().matmul(patched, rows, w_v, Some(b_v), out);
+        }
+        Ok(info)
+    }
+
+    fn validate(
+        &self,
+        hidden: &[f32],
+        rows: usize,
+        dim: usize,
+        action_out: Option<&[f32]>,
+        hidden_out: Option<&[f32]>,
+    ) -> Result<(), PatchError> {
+        let dims = self.reb.dims();
+        let max_rows = self.options.max_rows;
+        if rows == 0 || rows > max_rows {
+            return Err(PatchError::RowsOutOfRange { rows, max_rows });
+        }
+        if dim != dims.hidden_dim {
+            return Err(PatchError::WidthMismatch {
+                expected: dims.hidden_dim,
+                found: dim,
+            });
+        }
+        let expected = rows * dim;
+        if hidden.len() != expected {
+            return Err(PatchError::HiddenLength {
+                expected,
+                found: hidden.len(),
+            });
+        }
+        if let Some(out) = action_out {
+            if dims.action_dim == 0 {
+                return Err(PatchError::NoActionProjection);
+            }
+            if out.len() != rows * dims.action_dim {
+                return Err(PatchError::ActionLength {
+                    expected: rows * dims.action_dim,
+                    found: out.len(),
+                });
+            }
+        }
+        if let Some(out) = hidden_out {
+            if out.len() != expected {
+                return Err(PatchError::HiddenOutLength {
+                    expected,
+                    found: out.len(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// LayerNorm, router logits, softmax and the route (FAILPATCH.md steps 2-3).
+fn route(reb: &Reb, pooled: &[f32], normed: &mut [f32], mode: RouteMode) -> PatchInfo {
+    let router = &reb.router;
+    let d = pooled.len();
+    let mean = pooled.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
+    let var = pooled
+        .iter()
+        .map(|&v| (v as f64 - mean).powi(2))
+        .sum::<f64>()
+        / d as f64;
+    let inv_std = 1.0 / (var + reb.config().layer_norm_eps as f64).sqrt();
+    for (((n, &h), &w), &b) in normed
+        .iter_mut()
+        .zip(pooled)
+        .zip(&router.norm_weight)
+        .zip(&router.norm_bias)
+    {
+        *n = ((h as f64 - mean) * inv_std) as f32 * w + b;
+    }
+
+    let routes = reb.dims().num_routes();
+    let mut logits = [f64::NEG_INFINITY; MAX_ROUTES];
+    for (k, logit) in logits.iter_mut().enumerate().take(routes) {
+        let row = &router.proj_weight[k * d..(k + 1) * d];
+        *logit = dot(row, normed) as f64 + router.proj_bias[k] as f64;
+    }
+    let max = logits[..routes]
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    let mut exps = [0.0f64; MAX_ROUTES];
+    for (e, &l) in exps.iter_mut().zip(&logits[..routes]) {
+        *e = (l - max).exp();
+    }
+    let total: f64 = exps.iter().sum();
+    let mut probs = [0.0f32; MAX_ROUTES];
+    let mut best = 0;
+    for k in 0..routes {
+        probs[k] = (exps[k] / total) as f32;
+        if probs[k] > probs[best] {
+            best = k;
+        }
+    }
+    let route = match mode {
+        RouteMode::Top1 => best as u32,
+        RouteMode::Null => 0,
+        RouteMode::Expert(r) => r,
+    };
+    PatchInfo {
+        route,
+        num_routes: routes as u32,
+        probs,
+        clamped_rows: 0,
+        max_delta_norm: 0.0,
+    }
+}
+
+/// A dot product with 16 independent partial sums, so the compiler vectorises it.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..16 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// The first NaN/Inf in row-major hidden states, as an error.
+fn first_non_finite(hidden: &[f32], dim: usize) -> Option<PatchError> {
+    let index = hidden.iter().position(|v| !v.is_finite())?;
+    Some(PatchError::NonFiniteHidden {
+        row: index / dim,
+        col: index % dim,
+        value: hidden[index],
+    })
+}

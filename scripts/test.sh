@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The test command (README): installs what the tests need on a fresh machine, then runs
+# formatting, lints and every test. Safe to run again; installs are skipped when present.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# System packages: a C/C++ toolchain for the C ABI tests, libclang for iceoryx2's bindgen.
+need_apt=()
+command -v gcc >/dev/null || need_apt+=(gcc)
+command -v g++ >/dev/null || need_apt+=(g++)
+command -v python3 >/dev/null || need_apt+=(python3 python3-venv)
+if ((${#need_apt[@]})); then
+  if command -v apt-get >/dev/null; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
+  else
+    echo "missing: ${need_apt[*]} (install them with your package manager)" >&2
+    exit 1
+  fi
+fi
+
+# The Python venv of the independent reference (numpy) and the ONNX Runtime peer.
+req=tests/reference/requirements.txt
+if [[ ! -x .venv/bin/python ]] || ! cmp -s "$req" .venv/.requirements 2>/dev/null; then
+  python3 -m venv .venv
+  .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
+  cp "$req" .venv/.requirements
+fi
+
+rustup component add rustfmt clippy >/dev/null 2>&1 || true
+cargo fmt --all --check
+cargo clippy --workspace --all-targets --locked -- -D warnings
+.venv/bin/python tests/reference/test_reference.py
+cargo test --workspace --locked
