@@ -135,3 +135,13 @@ impl Reb {
         self.action_proj.is_some()
     }
 }
+
+impl std::fmt::Debug for Reb {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Reb")
+            .field("dims", &self.dims)
+            .field("config", &self.config)
+            .field("kernel", &self.kernel)
+            .finish_non_exhaustive()
+    }
+}

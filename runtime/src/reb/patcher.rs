@@ -431,3 +431,12 @@ fn first_non_finite(hidden: &[f32], dim: usize) -> Option<PatchError> {
         value: hidden[index],
     })
 }
+
+impl std::fmt::Debug for Patcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Patcher")
+            .field("reb", &self.reb)
+            .field("options", &self.options)
+            .finish_non_exhaustive()
+    }
+}

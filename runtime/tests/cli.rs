@@ -1,0 +1,232 @@
+//! The CLI (contract 0): `inspect`, `init-reb`, `patch` and `demo`; success prints what
+//! was done, failure is one line on stderr and a non-zero exit status.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn failpatch(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        .args(args)
+        .output()
+        .expect("run failpatch")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Asserts failure with exactly one `failpatch: error:` line on stderr containing `needle`.
+fn assert_fails_with(o: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success(),
+        "expected failure, got success: {}",
+        stdout(o)
+    );
+    assert_eq!(err.lines().count(), 1, "one line on stderr: {err:?}");
+    assert!(err.starts_with("failpatch: error: "), "{err:?}");
+    assert!(
+        err.contains(needle),
+        "stderr {err:?} should mention {needle:?}"
+    );
+}
+
+fn path(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn init_reb_then_inspect_shows_the_paper_parameter_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let reb = dir.path().join("reb.safetensors");
+    let o = failpatch(&[
+        "init-reb",
+        "--out",
+        path(&reb),
+        "--zero-down",
+        "--dtype",
+        "bf16",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = failpatch(&["inspect", path(&reb)]);
+    assert!(o.status.success());
+    let text = stdout(&o);
+    assert!(text.contains("experts 17301504, router 11273"), "{text}");
+    assert!(
+        text.contains("hidden_dim d = 1024, expert_dim d_e = 704, experts K = 8"),
+        "{text}"
+    );
+    assert!(
+        text.contains("experts.8.down.weight") && text.contains("BF16"),
+        "{text}"
+    );
+}
+
+#[test]
+fn zero_down_reb_patch_returns_the_input_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let (reb, hidden, out) = (
+        dir.path().join("r"),
+        dir.path().join("h"),
+        dir.path().join("o"),
+    );
+    let o = failpatch(&[
+        "init-reb",
+        "--out",
+        path(&reb),
+        "--hidden-dim",
+        "32",
+        "--expert-dim",
+        "16",
+        "--experts",
+        "2",
+        "--action-dim",
+        "6",
+        "--zero-down",
+    ]);
+    assert!(o.status.success());
+    let z: Vec<f32> = (0..4 * 32).map(|i| (i as f32 * 0.1).cos()).collect();
+    failpatch::tensor_file::write(
+        &hidden,
+        &[failpatch::tensor_file::OutTensor::f32(
+            "action_hidden",
+            vec![1, 4, 32],
+            &z,
+        )],
+    )
+    .unwrap();
+    let o = failpatch(&[
+        "patch",
+        "--reb",
+        path(&reb),
+        "--hidden",
+        path(&hidden),
+        "--out",
+        path(&out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let patched = failpatch::tensor_file::read_f32(&out, "patched_hidden").unwrap();
+    assert_eq!(patched.shape, vec![4, 32]);
+    assert_eq!(patched.values, z);
+    assert_eq!(
+        failpatch::tensor_file::read_f32(&out, "action")
+            .unwrap()
+            .shape,
+        vec![4, 6]
+    );
+}
+
+#[test]
+fn errors_are_one_line_with_a_non_zero_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.safetensors");
+    std::fs::write(&junk, b"definitely not safetensors").unwrap();
+    assert_fails_with(&failpatch(&["inspect", path(&junk)]), "header claims");
+    assert_fails_with(
+        &failpatch(&["inspect", "/nonexistent/x.safetensors"]),
+        "/nonexistent/x.safetensors",
+    );
+    assert_fails_with(
+        &failpatch(&[
+            "init-reb",
+            "--out",
+            path(&dir.path().join("r")),
+            "--experts",
+            "16",
+        ]),
+        "experts must be in 1..=15",
+    );
+
+    let reb = dir.path().join("reb");
+    assert!(failpatch(&[
+        "init-reb",
+        "--out",
+        path(&reb),
+        "--hidden-dim",
+        "16",
+        "--expert-dim",
+        "8",
+        "--experts",
+        "1"
+    ])
+    .status
+    .success());
+    let out = dir.path().join("out");
+    // The REB itself is not a hidden-state file.
+    assert_fails_with(
+        &failpatch(&[
+            "patch",
+            "--reb",
+            path(&reb),
+            "--hidden",
+            path(&reb),
+            "--out",
+            path(&out),
+        ]),
+        "action_hidden",
+    );
+    let hidden = dir.path().join("h");
+    let write = |shape: Vec<usize>, v: &[f32]| {
+        failpatch::tensor_file::write(
+            &hidden,
+            &[failpatch::tensor_file::OutTensor::f32(
+                "action_hidden",
+                shape,
+                v,
+            )],
+        )
+        .unwrap()
+    };
+    write(vec![2, 8], &[0.0; 16]);
+    assert_fails_with(
+        &failpatch(&[
+            "patch",
+            "--reb",
+            path(&reb),
+            "--hidden",
+            path(&hidden),
+            "--out",
+            path(&out),
+        ]),
+        "hidden_dim 16",
+    );
+    let mut z = vec![0.0; 32];
+    z[20] = f32::NAN;
+    write(vec![2, 16], &z);
+    assert_fails_with(
+        &failpatch(&[
+            "patch",
+            "--reb",
+            path(&reb),
+            "--hidden",
+            path(&hidden),
+            "--out",
+            path(&out),
+        ]),
+        "row 1, column 4",
+    );
+    write(vec![2, 2, 8], &[0.0; 32]);
+    assert_fails_with(
+        &failpatch(&[
+            "patch",
+            "--reb",
+            path(&reb),
+            "--hidden",
+            path(&hidden),
+            "--out",
+            path(&out),
+        ]),
+        "[H, d] or [1, H, d]",
+    );
+    assert!(!out.exists(), "no output on failure");
+}
+
+#[test]
+fn demo_runs_and_reports_routes_and_latency() {
+    let o = failpatch(&["demo", "--chunks", "3"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = stdout(&o);
+    assert!(text.contains("chunk   2: routes ["), "{text}");
+    assert!(text.contains("route use over 30 steps"), "{text}");
+    assert!(text.contains("p99.9"), "{text}");
+}

@@ -1,0 +1,117 @@
+//! `Patcher::patch` performs zero heap allocations: counted by a global allocator that
+//! tallies every allocation made on the calling thread.
+
+use failpatch::kernels::Kernel;
+use failpatch::reb::InitOptions;
+use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+
+struct Counting;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator; only adds a thread-local counter.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        System.realloc(ptr, layout, new_size)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(Cell::get)
+}
+
+#[test]
+fn patch_allocates_nothing_on_any_route_or_kernel() {
+    let options = InitOptions {
+        hidden_dim: 256,
+        expert_dim: 176,
+        num_experts: 4,
+        action_dim: 32,
+        ..InitOptions::default()
+    };
+    let reb = Reb::from_bytes(&options.to_bytes().unwrap()).unwrap();
+    let d = 256;
+    let z: Vec<f32> = (0..50 * d)
+        .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+        .collect();
+    let mut nan = z.clone();
+    nan[3 * d + 5] = f32::NAN;
+    let mut action = vec![0.0; 50 * 32];
+    let mut patched = vec![0.0; 50 * d];
+    for kernel in [Kernel::Avx512, Kernel::Avx2, Kernel::Portable] {
+        let mut reb = Reb::from_bytes(&options.to_bytes().unwrap()).unwrap();
+        if !reb.set_kernel(kernel) {
+            continue;
+        }
+        let reb = Arc::new(reb);
+        for route_mode in [
+            RouteMode::Top1,
+            RouteMode::Null,
+            RouteMode::Expert(1),
+            RouteMode::Expert(4),
+        ] {
+            for max_patch_norm in [None, Some(0.01)] {
+                let opts = PatcherOptions {
+                    max_rows: 50,
+                    max_patch_norm,
+                    route_mode,
+                };
+                let mut patcher = Patcher::with_options(reb.clone(), opts).unwrap();
+                let before = allocations();
+                let mut routes = 0;
+                for rows in [50, 1, 25, 50] {
+                    let info = patcher
+                        .patch(
+                            &z[..rows * d],
+                            rows,
+                            d,
+                            Some(&mut action[..rows * 32]),
+                            Some(&mut patched[..rows * d]),
+                        )
+                        .unwrap();
+                    routes += info.route;
+                    patcher.patch(&z[..rows * d], rows, d, None, None).unwrap();
+                    patcher
+                        .patch(
+                            &z[..rows * d],
+                            rows,
+                            d,
+                            Some(&mut action[..rows * 32]),
+                            None,
+                        )
+                        .unwrap();
+                }
+                // The error paths allocate nothing either.
+                assert!(patcher.patch(&nan, 50, d, Some(&mut action), None).is_err());
+                assert!(patcher.patch(&z, 51, d, None, None).is_err());
+                let during = allocations() - before;
+                assert_eq!(
+                    during, 0,
+                    "{kernel:?} {route_mode:?} {max_patch_norm:?}: {during} allocations"
+                );
+                std::hint::black_box(routes);
+            }
+        }
+    }
+    // The counter works: a Vec allocates.
+    let before = allocations();
+    std::hint::black_box(vec![1u8; 16]);
+    assert_eq!(allocations() - before, 1);
+    drop(reb);
+}
