@@ -52,6 +52,24 @@ enum Command {
         #[arg(long)]
         max_patch_norm: Option<f32>,
     },
+    /// Time the patch on the paper's shapes: p50/p99/p99.9/max and deadline misses.
+    Bench {
+        /// Which routes to time.
+        #[arg(long, value_enum, default_value_t = Scenario::All)]
+        scenario: Scenario,
+        /// Timed iterations per scenario (after warm-up).
+        #[arg(long, default_value_t = 2000)]
+        iters: usize,
+        /// Warm-up iterations per scenario.
+        #[arg(long, default_value_t = 200)]
+        warmup: usize,
+        /// Deadline per call in microseconds; calls above it are counted as misses.
+        #[arg(long, default_value_t = 2000)]
+        deadline_us: u64,
+        /// Use this REB instead of the embedded default (seeded paper shapes).
+        #[arg(long)]
+        reb: Option<PathBuf>,
+    },
     /// Write a valid random REB.
     InitReb {
         /// Output file.
@@ -81,6 +99,16 @@ enum Command {
     },
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Scenario {
+    /// The Null route: router plus W_v only.
+    PatchNull,
+    /// Expert 1 forced: router, one SwiGLU expert on every row, W_v.
+    PatchExpert,
+    /// Both.
+    All,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 enum DtypeArg {
     F32,
@@ -93,6 +121,19 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo { chunks } => demo(chunks),
         Command::Inspect { file } => inspect(&file),
+        Command::Bench {
+            scenario,
+            iters,
+            warmup,
+            deadline_us,
+            reb,
+        } => bench(
+            scenario,
+            iters,
+            warmup,
+            Duration::from_micros(deadline_us),
+            reb.as_deref(),
+        ),
         Command::Patch {
             reb,
             hidden,
@@ -306,6 +347,74 @@ fn demo(chunks: usize) -> Result<(), String> {
         match LatencySummary::from_samples(times, Some(Duration::from_micros(2000))) {
             Some(s) => println!("{label}: {}  over 2 ms: {}", s.line(), s.misses),
             None => println!("{label}: not taken"),
+        }
+    }
+    Ok(())
+}
+
+fn bench(
+    scenario: Scenario,
+    iters: usize,
+    warmup: usize,
+    deadline: Duration,
+    reb: Option<&Path>,
+) -> Result<(), String> {
+    let reb = match reb {
+        Some(path) => Reb::load(path).map_err(|e| e.to_string())?,
+        None => Reb::from_bytes(
+            &InitOptions::default()
+                .to_bytes()
+                .map_err(|e| e.to_string())?,
+        )
+        .map_err(|e| e.to_string())?,
+    };
+    let reb = Arc::new(reb);
+    let dims = reb.dims();
+    let (rows, d) = (50, dims.hidden_dim);
+    println!(
+        "patch bench: H = {rows}, d = {d}, d_e = {}, K = {}, A = {}, kernel {}, {iters} iterations after {warmup} warm-up, deadline {} us",
+        dims.expert_dim,
+        dims.num_experts,
+        dims.action_dim,
+        reb.kernel().name(),
+        deadline.as_micros()
+    );
+    let mut rng = Rng(7);
+    let z: Vec<f32> = (0..rows * d).map(|_| rng.normal()).collect();
+    let mut action = vec![0.0f32; rows * dims.action_dim];
+    let scenarios = [
+        (Scenario::PatchNull, RouteMode::Null),
+        (Scenario::PatchExpert, RouteMode::Expert(1)),
+    ];
+    for (name, mode) in scenarios {
+        if scenario != Scenario::All && scenario != name {
+            continue;
+        }
+        let options = PatcherOptions {
+            max_rows: rows,
+            max_patch_norm: None,
+            route_mode: mode,
+        };
+        let mut patcher = Patcher::with_options(reb.clone(), options).map_err(|e| e.to_string())?;
+        let mut samples = Vec::with_capacity(iters);
+        for i in 0..warmup + iters {
+            let action_out = (dims.action_dim > 0).then_some(&mut action[..]);
+            let began = Instant::now();
+            patcher
+                .patch(&z, rows, d, action_out, None)
+                .map_err(|e| e.to_string())?;
+            let took = began.elapsed();
+            if i >= warmup {
+                samples.push(took);
+            }
+        }
+        let label = if mode == RouteMode::Null {
+            "patch-null  "
+        } else {
+            "patch-expert"
+        };
+        if let Some(s) = LatencySummary::from_samples(&mut samples, Some(deadline)) {
+            println!("{label}: {}  misses {}", s.line(), s.misses);
         }
     }
     Ok(())

@@ -1,8 +1,29 @@
 //! Loading a REB from safetensors (contract 1, `failpatch-reb` version 1).
 //!
-//! The file is read once; each tensor is decoded (F32/BF16/F16 -> f32), checked for
-//! NaN/Inf, packed into the kernel layout and the decoded copy dropped, so only the
-//! packed weights stay in memory.
+//! # The format
+//! Tensor names follow PyTorch `state_dict` layout (`nn.Linear.weight` is `[out, in]`),
+//! so `safetensors.torch.save_file(module.state_dict(), path, metadata)` exports as is:
+//!
+//! | tensor | shape | meaning |
+//! |---|---|---|
+//! | `router.norm.weight`, `router.norm.bias` | `[d]` | LayerNorm on the pooled `h` |
+//! | `router.proj.weight`, `router.proj.bias` | `[K+1, d]`, `[K+1]` | logits; row 0 is Null |
+//! | `experts.{k}.gate.weight`, `experts.{k}.up.weight` | `[d_e, d]` | k = 1..=K |
+//! | `experts.{k}.down.weight` | `[d, d_e]` | |
+//! | `action_proj.weight`, `action_proj.bias` | `[A, d]`, `[A]` | optional frozen `W_v` |
+//!
+//! Metadata (all strings): `format = "failpatch-reb"`, `version = "1"`,
+//! `layer_norm_eps` (default `"1e-5"`, > 0), `residual_scale` (default `"1.0"`).
+//! K, d, d_e and A come from the shapes (`router.norm.weight`, `router.proj.weight`,
+//! `experts.1.gate.weight`, `action_proj.weight`) and every other tensor is checked
+//! against them; 1 <= K <= 15. Dtypes F32, BF16 and F16 are accepted. Any other dtype,
+//! a missing or extra tensor, a wrong shape, NaN/Inf, a truncated file or a header that
+//! claims more bytes than the file has is a [`LoadError`] naming the tensor.
+//!
+//! # Memory
+//! The file is read once; each tensor is decoded to f32, checked for NaN/Inf, packed
+//! into the kernel layout and its decoded copy dropped, so only the packed weights stay
+//! in memory (the file bytes are released when loading returns).
 
 use super::{Expert, Reb, RebConfig, RebDims, Router, TensorSummary};
 use crate::kernels::{Kernel, PackedGateUp, PackedMatrix};
