@@ -5,8 +5,10 @@
 //! (Null or one of K experts, Top-1), applies the expert residual and the frozen `W_v`,
 //! without allocating.
 
+pub mod backend;
 pub mod kernels;
 pub mod latency;
+pub mod policy;
 pub mod reb;
 pub mod tensor_file;
 

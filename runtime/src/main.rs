@@ -4,7 +4,9 @@
 //! status 1 (2 for usage errors, from clap).
 
 use clap::{Parser, Subcommand, ValueEnum};
+use failpatch::backend::BackendKind;
 use failpatch::latency::LatencySummary;
+use failpatch::policy::{Noise, Observation, Policy, PolicyExport};
 use failpatch::reb::{InitOptions, WeightDtype};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
@@ -70,6 +72,30 @@ enum Command {
         #[arg(long)]
         reb: Option<PathBuf>,
     },
+    /// Run the frozen policy for one chunk (optionally patched by a REB).
+    Run {
+        /// The policy directory (policy.json, step.onnx, ...).
+        #[arg(long)]
+        policy: PathBuf,
+        /// A REB to patch every denoising step with (Top-1); without it the base policy runs.
+        #[arg(long)]
+        reb: Option<PathBuf>,
+        /// Observation tensors by name (safetensors).
+        #[arg(long)]
+        obs: PathBuf,
+        /// `noise` f32 [1,H,A] (safetensors); without it, N(0, I) from --seed.
+        #[arg(long)]
+        noise: Option<PathBuf>,
+        /// Seed of the noise when --noise is not given.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The engine that runs the graphs.
+        #[arg(long, value_enum, default_value_t = BackendArg::Tract)]
+        backend: BackendArg,
+        /// Output safetensors: `actions`, `actions_normalized`, `routes`.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Write a valid random REB.
     InitReb {
         /// Output file.
@@ -110,6 +136,21 @@ enum Scenario {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    Tract,
+    Ort,
+}
+
+impl BackendArg {
+    fn kind(self) -> BackendKind {
+        match self {
+            BackendArg::Tract => BackendKind::Tract,
+            BackendArg::Ort => BackendKind::Ort,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum DtypeArg {
     F32,
     Bf16,
@@ -121,6 +162,23 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo { chunks } => demo(chunks),
         Command::Inspect { file } => inspect(&file),
+        Command::Run {
+            policy,
+            reb,
+            obs,
+            noise,
+            seed,
+            backend,
+            out,
+        } => run(
+            &policy,
+            reb.as_deref(),
+            &obs,
+            noise.as_deref(),
+            seed,
+            backend.kind(),
+            &out,
+        ),
         Command::Bench {
             scenario,
             iters,
@@ -175,7 +233,80 @@ fn main() -> ExitCode {
     }
 }
 
+fn run(
+    policy_dir: &Path,
+    reb: Option<&Path>,
+    obs: &Path,
+    noise: Option<&Path>,
+    seed: u64,
+    backend: BackendKind,
+    out: &Path,
+) -> Result<(), String> {
+    let mut policy = Policy::load(policy_dir, backend).map_err(|e| e.to_string())?;
+    let m = policy.manifest().clone();
+    let observation = Observation::load(obs, &m.observation).map_err(|e| e.to_string())?;
+    let noise_values = match noise {
+        Some(path) => {
+            let t = tensor_file::read_f32(path, "noise").map_err(|e| e.to_string())?;
+            if t.shape != [1, m.horizon, m.action_dim] {
+                return Err(format!(
+                    "{}: noise has shape {:?}, expected [1, {}, {}]",
+                    path.display(),
+                    t.shape,
+                    m.horizon,
+                    m.action_dim
+                ));
+            }
+            Some(t.values)
+        }
+        None => None,
+    };
+    let mut patcher = match reb {
+        Some(path) => {
+            let reb = Arc::new(Reb::load(path).map_err(|e| format!("{}: {e}", path.display()))?);
+            Some(Patcher::new(reb, m.horizon).map_err(|e| e.to_string())?)
+        }
+        None => None,
+    };
+    let noise = match &noise_values {
+        Some(values) => Noise::Given(values),
+        None => Noise::Seed(seed),
+    };
+    let chunk = policy
+        .infer(&observation, noise, patcher.as_mut())
+        .map_err(|e| e.to_string())?;
+    let routes: Vec<i64> = chunk.routes.iter().map(|&r| r as i64).collect();
+    tensor_file::write(
+        out,
+        &[
+            OutTensor::f32("actions", vec![m.horizon, chunk.robot_dims], &chunk.actions),
+            OutTensor::f32(
+                "actions_normalized",
+                vec![m.horizon, m.action_dim],
+                &chunk.actions_normalized,
+            ),
+            OutTensor::i64("routes", vec![routes.len()], &routes),
+        ],
+    )
+    .map_err(|e| e.to_string())?;
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    println!(
+        "{}: routes {:?}; prefix {:.2} ms, steps {:.2} ms, patch {:.3} ms, total {:.2} ms; wrote {}",
+        policy.backend_name(),
+        chunk.routes,
+        ms(chunk.timings.prefix),
+        ms(chunk.timings.steps.iter().sum()),
+        ms(chunk.timings.patches.iter().sum()),
+        ms(chunk.timings.total),
+        out.display()
+    );
+    Ok(())
+}
+
 fn inspect(file: &Path) -> Result<(), String> {
+    if file.is_dir() {
+        return inspect_policy(file);
+    }
     let reb = Reb::load(file).map_err(|e| e.to_string())?;
     let dims = reb.dims();
     let config = reb.config();
@@ -201,6 +332,47 @@ fn inspect(file: &Path) -> Result<(), String> {
     for t in reb.tensors() {
         println!("  {:<28} {:<5} {:?}", t.name, t.dtype, t.shape);
     }
+    Ok(())
+}
+
+fn inspect_policy(dir: &Path) -> Result<(), String> {
+    let export = PolicyExport::load(dir).map_err(|e| e.to_string())?;
+    let m = &export.manifest;
+    println!("{}: failpatch-policy v1", dir.display());
+    println!(
+        "  horizon H = {}, action_dim A = {}, hidden_dim d = {}, steps N = {}, n_exec = {}",
+        m.horizon, m.action_dim, m.hidden_dim, m.num_steps, m.n_exec
+    );
+    println!("  observation:");
+    for o in &m.observation {
+        println!("    {:<16} {:<4} {:?}", o.name, o.dtype.name(), o.shape);
+    }
+    if let Some(prefix) = &export.spec.prefix {
+        println!(
+            "  prefix {}: outputs {:?}",
+            prefix.path.display(),
+            prefix.outputs
+        );
+    }
+    println!(
+        "  step {}: hidden `{}`, fed from prefix {:?}",
+        export.spec.step.path.display(),
+        export.spec.hidden,
+        export.spec.prefix_feeds
+    );
+    println!(
+        "  W_v [{}, {}] from {}",
+        m.action_dim,
+        m.hidden_dim,
+        m.action_proj
+            .as_deref()
+            .unwrap_or("the step graph's action_out_proj")
+    );
+    println!(
+        "  norm over {} dims, robot dims {:?}",
+        m.q01.len(),
+        m.robot_action_dims
+    );
     Ok(())
 }
 

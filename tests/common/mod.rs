@@ -29,10 +29,15 @@ pub fn python() -> PathBuf {
     venv
 }
 
-/// Runs the numpy reference CLI with `args`, panicking with its stderr on failure.
+/// Runs the numpy REB reference CLI with `args`, panicking with its stderr on failure.
 pub fn reference(args: &[&str]) {
+    reference_script("reb_reference.py", args)
+}
+
+/// Runs `tests/reference/SCRIPT` with `args`, panicking with its stderr on failure.
+pub fn reference_script(script: &str, args: &[&str]) {
     let out = Command::new(python())
-        .arg(root().join("tests/reference/reb_reference.py"))
+        .arg(root().join("tests/reference").join(script))
         .args(args)
         .output()
         .expect("run the numpy reference");

@@ -169,7 +169,7 @@ impl Reb {
                 dtype: format!("{:?}", view.dtype()),
                 shape: view.shape().to_vec(),
             });
-            decode(name, view.dtype(), view.data())
+            decode_weights(name, view.dtype(), view.data())
         };
         let (d, d_e, k) = (dims.hidden_dim, dims.expert_dim, dims.num_experts);
         let router = Router {
@@ -425,7 +425,7 @@ fn check_shape(name: &str, found: &[usize], expected: &[usize]) -> Result<(), Lo
 }
 
 /// Decodes little-endian F32/BF16/F16 data to f32 and rejects NaN/Inf.
-fn decode(name: &str, dtype: Dtype, data: &[u8]) -> Result<Vec<f32>, LoadError> {
+pub fn decode_weights(name: &str, dtype: Dtype, data: &[u8]) -> Result<Vec<f32>, LoadError> {
     let values: Vec<f32> = match dtype {
         Dtype::F32 => data
             .chunks_exact(4)

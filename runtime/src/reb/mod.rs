@@ -9,8 +9,8 @@ mod init;
 mod load;
 mod patcher;
 
-pub use init::{encode, InitError, InitOptions, NamedTensor, WeightDtype};
-pub use load::{LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
+pub use init::{encode, InitError, InitOptions, NamedTensor, Rng, WeightDtype};
+pub use load::{decode_weights, LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
 pub use patcher::{
     PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, RouteMode, MAX_ROUTES,
 };

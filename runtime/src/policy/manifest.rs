@@ -1,0 +1,358 @@
+//! `policy.json`, the manifest of a frozen policy export (contract 2, `failpatch-policy`
+//! version 1).
+//!
+//! ```json
+//! { "format": "failpatch-policy", "version": 1,
+//!   "horizon": 50, "action_dim": 32, "hidden_dim": 1024, "num_steps": 10, "n_exec": 25,
+//!   "prefix": "prefix.onnx",            (or null: the step graph takes the observation)
+//!   "step": "step.onnx",
+//!   "hidden_output": "action_hidden",   (step output, or an inner tensor of an ordinary export)
+//!   "action_proj": "action_proj.safetensors",   (action_proj.weight [A,d], action_proj.bias [A])
+//!   "observation": { "image_0": {"shape": [1,3,224,224], "dtype": "f32"}, ... },
+//!   "norm": { "q01": [...], "q99": [...] },
+//!   "robot_action_dims": [0, 1, ...] }
+//! ```
+//! Unknown keys are ignored; a missing required key is an error naming it. `hidden_output`
+//! may be omitted for an ordinary export (the runtime then finds the input of the final
+//! `d -> A` MatMul/Gemm), and `action_proj` may be omitted when `W_v` is lifted from the
+//! step graph. Observation dtypes: `f32`, `f16`, `i64`, `i32`, `bool`.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// The `format` value of a policy manifest.
+pub const POLICY_FORMAT: &str = "failpatch-policy";
+
+/// Element type of an observation tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ElemType {
+    /// 32-bit float.
+    F32,
+    /// 16-bit float.
+    F16,
+    /// 64-bit signed integer.
+    I64,
+    /// 32-bit signed integer.
+    I32,
+    /// Boolean (one byte per element in safetensors, `BOOL`).
+    Bool,
+}
+
+impl ElemType {
+    /// The manifest spelling (`f32`, `f16`, `i64`, `i32`, `bool`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ElemType::F32 => "f32",
+            ElemType::F16 => "f16",
+            ElemType::I64 => "i64",
+            ElemType::I32 => "i32",
+            ElemType::Bool => "bool",
+        }
+    }
+
+    fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "f32" => ElemType::F32,
+            "f16" => ElemType::F16,
+            "i64" => ElemType::I64,
+            "i32" => ElemType::I32,
+            "bool" => ElemType::Bool,
+            _ => return None,
+        })
+    }
+}
+
+/// One observation input: name, static shape and dtype.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct InputSpec {
+    /// Graph input name.
+    pub name: String,
+    /// Static shape.
+    pub shape: Vec<usize>,
+    /// Element type.
+    pub dtype: ElemType,
+}
+
+impl InputSpec {
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// Whether the tensor has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The parsed manifest.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Manifest {
+    /// H: action steps per chunk.
+    pub horizon: usize,
+    /// A: model action width.
+    pub action_dim: usize,
+    /// d: action hidden width.
+    pub hidden_dim: usize,
+    /// N: denoising steps per chunk.
+    pub num_steps: usize,
+    /// Steps executed before replanning.
+    pub n_exec: usize,
+    /// The prefix graph file, if any.
+    pub prefix: Option<String>,
+    /// The step graph file.
+    pub step: String,
+    /// The step output (or inner tensor) holding Z; None = find it.
+    pub hidden_output: Option<String>,
+    /// The frozen projection file; None = lift it from the step graph.
+    pub action_proj: Option<String>,
+    /// Observation inputs, in the manifest's order.
+    pub observation: Vec<InputSpec>,
+    /// Quantile `q01` per normalised dimension.
+    pub q01: Vec<f32>,
+    /// Quantile `q99` per normalised dimension.
+    pub q99: Vec<f32>,
+    /// The action columns the robot receives, in order.
+    pub robot_action_dims: Vec<usize>,
+}
+
+/// Why a manifest could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ManifestError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// The manifest path.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file is not JSON.
+    #[error("{path} is not valid JSON: {reason}")]
+    Json {
+        /// The manifest path.
+        path: PathBuf,
+        /// The parser's message.
+        reason: String,
+    },
+    /// A required key is absent.
+    #[error("policy.json: required key `{key}` is missing")]
+    MissingKey {
+        /// The key (dotted for nested keys).
+        key: String,
+    },
+    /// A key has a value of the wrong type or out of range.
+    #[error("policy.json: `{key}` is invalid: {reason}")]
+    InvalidKey {
+        /// The key (dotted for nested keys).
+        key: String,
+        /// What is expected.
+        reason: String,
+    },
+}
+
+fn missing(key: &str) -> ManifestError {
+    ManifestError::MissingKey {
+        key: key.to_string(),
+    }
+}
+
+fn invalid(key: &str, reason: impl Into<String>) -> ManifestError {
+    ManifestError::InvalidKey {
+        key: key.to_string(),
+        reason: reason.into(),
+    }
+}
+
+fn positive(json: &Value, key: &str) -> Result<usize, ManifestError> {
+    let v = json.get(key).ok_or_else(|| missing(key))?;
+    match v.as_u64() {
+        Some(n) if n > 0 => usize::try_from(n).map_err(|_| invalid(key, "too large")),
+        _ => Err(invalid(
+            key,
+            format!("expected a positive integer, found {v}"),
+        )),
+    }
+}
+
+fn file_name(json: &Value, key: &str, required: bool) -> Result<Option<String>, ManifestError> {
+    match json.get(key) {
+        None if required => Err(missing(key)),
+        None | Some(Value::Null) if !required => Ok(None),
+        Some(Value::String(s)) if !s.is_empty() => Ok(Some(s.clone())),
+        Some(other) => Err(invalid(key, format!("expected a file name, found {other}"))),
+        None => Err(missing(key)),
+    }
+}
+
+fn numbers(json: &Value, key: &str) -> Result<Vec<f32>, ManifestError> {
+    let list = json
+        .as_array()
+        .ok_or_else(|| invalid(key, "expected a list of numbers"))?;
+    list.iter()
+        .map(|v| {
+            v.as_f64()
+                .map(|x| x as f32)
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| invalid(key, format!("expected finite numbers, found {v}")))
+        })
+        .collect()
+}
+
+impl Manifest {
+    /// Reads `policy.json` from a policy directory.
+    pub fn load(dir: &Path) -> Result<Self, ManifestError> {
+        let path = dir.join("policy.json");
+        let text = std::fs::read_to_string(&path).map_err(|source| ManifestError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let json: Value = serde_json::from_str(&text).map_err(|e| ManifestError::Json {
+            path,
+            reason: e.to_string(),
+        })?;
+        Self::from_json(&json)
+    }
+
+    /// Parses and checks a manifest.
+    pub fn from_json(json: &Value) -> Result<Self, ManifestError> {
+        if !json.is_object() {
+            return Err(invalid("(root)", "expected a JSON object"));
+        }
+        match json.get("format") {
+            None => return Err(missing("format")),
+            Some(Value::String(s)) if s == POLICY_FORMAT => {}
+            Some(other) => {
+                return Err(invalid(
+                    "format",
+                    format!("expected \"{POLICY_FORMAT}\", found {other}"),
+                ))
+            }
+        }
+        match json.get("version") {
+            None => return Err(missing("version")),
+            Some(v) if v.as_u64() == Some(1) || v.as_str() == Some("1") => {}
+            Some(other) => {
+                return Err(invalid(
+                    "version",
+                    format!("this runtime reads version 1, found {other}"),
+                ))
+            }
+        }
+        let horizon = positive(json, "horizon")?;
+        let action_dim = positive(json, "action_dim")?;
+        let hidden_dim = positive(json, "hidden_dim")?;
+        let num_steps = positive(json, "num_steps")?;
+        let n_exec = positive(json, "n_exec")?;
+        if n_exec > horizon {
+            return Err(invalid(
+                "n_exec",
+                format!("{n_exec} is larger than horizon {horizon}"),
+            ));
+        }
+        if !json.as_object().is_some_and(|o| o.contains_key("prefix")) {
+            return Err(missing("prefix"));
+        }
+        let prefix = file_name(json, "prefix", false)?;
+        let step = file_name(json, "step", true)?.ok_or_else(|| missing("step"))?;
+        let hidden_output = file_name(json, "hidden_output", false)?;
+        let action_proj = file_name(json, "action_proj", false)?;
+
+        let obs = json
+            .get("observation")
+            .ok_or_else(|| missing("observation"))?;
+        let obs = obs.as_object().ok_or_else(|| {
+            invalid(
+                "observation",
+                "expected an object of name -> {shape, dtype}",
+            )
+        })?;
+        let mut observation = Vec::with_capacity(obs.len());
+        for (name, spec) in obs {
+            let key = format!("observation.{name}");
+            let shape = spec
+                .get("shape")
+                .ok_or_else(|| missing(&format!("{key}.shape")))?
+                .as_array()
+                .and_then(|dims| {
+                    dims.iter()
+                        .map(|d| d.as_u64().map(|d| d as usize))
+                        .collect::<Option<Vec<_>>>()
+                })
+                .ok_or_else(|| {
+                    invalid(
+                        &format!("{key}.shape"),
+                        "expected a list of non-negative integers",
+                    )
+                })?;
+            let dtype = spec
+                .get("dtype")
+                .ok_or_else(|| missing(&format!("{key}.dtype")))?;
+            let dtype = dtype.as_str().and_then(ElemType::parse).ok_or_else(|| {
+                invalid(
+                    &format!("{key}.dtype"),
+                    format!("expected f32, f16, i64, i32 or bool, found {dtype}"),
+                )
+            })?;
+            observation.push(InputSpec {
+                name: name.clone(),
+                shape,
+                dtype,
+            });
+        }
+
+        let norm = json.get("norm").ok_or_else(|| missing("norm"))?;
+        let q01 = numbers(
+            norm.get("q01").ok_or_else(|| missing("norm.q01"))?,
+            "norm.q01",
+        )?;
+        let q99 = numbers(
+            norm.get("q99").ok_or_else(|| missing("norm.q99"))?,
+            "norm.q99",
+        )?;
+        if q01.len() != q99.len() || q01.len() > action_dim {
+            return Err(invalid(
+                "norm",
+                format!("q01 ({}) and q99 ({}) must have the same length, at most action_dim = {action_dim}", q01.len(), q99.len()),
+            ));
+        }
+        let dims = json
+            .get("robot_action_dims")
+            .ok_or_else(|| missing("robot_action_dims"))?;
+        let robot_action_dims = dims
+            .as_array()
+            .and_then(|l| {
+                l.iter()
+                    .map(|d| d.as_u64().map(|d| d as usize))
+                    .collect::<Option<Vec<_>>>()
+            })
+            .ok_or_else(|| invalid("robot_action_dims", "expected a list of column indices"))?;
+        if robot_action_dims.is_empty() {
+            return Err(invalid(
+                "robot_action_dims",
+                "must name at least one column",
+            ));
+        }
+        if let Some(&bad) = robot_action_dims.iter().find(|&&d| d >= action_dim) {
+            return Err(invalid(
+                "robot_action_dims",
+                format!("column {bad} is outside 0..{action_dim}"),
+            ));
+        }
+        Ok(Self {
+            horizon,
+            action_dim,
+            hidden_dim,
+            num_steps,
+            n_exec,
+            prefix,
+            step,
+            hidden_output,
+            action_proj,
+            observation,
+            q01,
+            q99,
+            robot_action_dims,
+        })
+    }
+}

@@ -1,0 +1,472 @@
+//! The frozen policy (contract 2): loading an ONNX export and the flow-matching loop
+//! with in-loop REB patching.
+//!
+//! Per chunk: the prefix graph once, then for `i in 0..N`: `t = 1 - i/N`,
+//! `Z = step(prefix outputs or observation, x, t)`, `Z' = patch(Z)` (Top-1, when a REB is
+//! given), `v = Z' W_v^T + b_v`, `x = x + dt * v` with `dt = -1/N`. The final `x` is
+//! unnormalised per dimension `j < len(q01)` as `(x + 1) / 2 * (q99 - q01 + 1e-6) + q01`
+//! and the `robot_action_dims` columns are kept in order.
+
+pub mod graph;
+pub mod manifest;
+pub mod observation;
+pub mod test_policy;
+
+pub use manifest::{ElemType, InputSpec, Manifest, ManifestError};
+pub use observation::{InputTensor, Observation, ObservationError, TensorData};
+
+use crate::backend::{self, BackendError, BackendKind, BackendSpec, PolicyBackend, TIMESTEP, X_T};
+use crate::kernels::{Kernel, PackedMatrix};
+use crate::reb::{PatchError, PatchInfo, Patcher, MAX_ROUTES};
+use graph::{GraphError, LiftedProjection};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Why a policy could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    /// `policy.json` is missing, malformed, or lacks a key.
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+    /// An ONNX file is unreadable or corrupt, or the hidden tensor cannot be found.
+    #[error(transparent)]
+    Graph(#[from] GraphError),
+    /// A graph input that nothing feeds.
+    #[error("{graph}: input `{input}` is not fed by the manifest (observation), the prefix outputs, `x_t` or `timestep`")]
+    UnfedInput {
+        /// The graph file.
+        graph: PathBuf,
+        /// The input name.
+        input: String,
+    },
+    /// A graph input whose declared shape disagrees with the manifest.
+    #[error("{graph}: input `{input}` is declared as {declared}, the manifest implies {expected}")]
+    InputShape {
+        /// The graph file.
+        graph: PathBuf,
+        /// The input name.
+        input: String,
+        /// The graph's declaration.
+        declared: String,
+        /// What the manifest implies.
+        expected: String,
+    },
+    /// The frozen projection file is missing or malformed.
+    #[error("action_proj {path}: {reason}")]
+    ActionProj {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The REB does not fit the policy.
+    #[error("the REB has hidden_dim {reb}, the policy's hidden_dim is {policy}")]
+    RebMismatch {
+        /// The REB's d.
+        reb: usize,
+        /// The policy's d.
+        policy: usize,
+    },
+    /// The patcher cannot hold H rows.
+    #[error("the patcher holds at most {max_rows} rows, the policy's horizon is {horizon}")]
+    PatcherTooSmall {
+        /// The patcher's limit.
+        max_rows: usize,
+        /// H.
+        horizon: usize,
+    },
+    /// The observation does not match the manifest.
+    #[error(transparent)]
+    Observation(#[from] ObservationError),
+    /// The caller's noise has the wrong size or holds NaN/Inf.
+    #[error("noise must hold H * A = {expected} finite values, got {found} values{}", if *.non_finite { " with NaN/Inf" } else { "" })]
+    Noise {
+        /// H * A.
+        expected: usize,
+        /// What was given.
+        found: usize,
+        /// Whether it held NaN/Inf.
+        non_finite: bool,
+    },
+    /// The backend failed.
+    #[error(transparent)]
+    Backend(#[from] BackendError),
+    /// The patch rejected the step's hidden states (e.g. NaN from the graph).
+    #[error("patch at denoising step {step}: {source}")]
+    Patch {
+        /// The step index.
+        step: usize,
+        /// The patch error.
+        source: PatchError,
+    },
+}
+
+/// What one chunk did: actions, routes, probabilities and timings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chunk {
+    /// Unnormalised actions `[H, robot dims]`, row-major.
+    pub actions: Vec<f32>,
+    /// Number of robot dims per row.
+    pub robot_dims: usize,
+    /// The final normalised `x` `[H, A]`.
+    pub actions_normalized: Vec<f32>,
+    /// The route of every denoising step (0 = Null; all 0 without a REB).
+    pub routes: Vec<u32>,
+    /// Router probabilities per step (`K + 1` valid entries; empty without a REB).
+    pub probs: Vec<[f32; MAX_ROUTES]>,
+    /// Number of routes (`K + 1`, 0 without a REB).
+    pub num_routes: usize,
+    /// Timings.
+    pub timings: ChunkTimings,
+}
+
+/// Where a chunk's time went.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct ChunkTimings {
+    /// The prefix graph.
+    pub prefix: Duration,
+    /// Each step graph.
+    pub steps: Vec<Duration>,
+    /// Each patch (REB + `W_v`).
+    pub patches: Vec<Duration>,
+    /// The whole chunk.
+    pub total: Duration,
+}
+
+/// Where the initial noise comes from.
+#[derive(Clone, Copy, Debug)]
+pub enum Noise<'a> {
+    /// `H * A` values from the caller (`noise` [1, H, A]).
+    Given(&'a [f32]),
+    /// `N(0, I)` from a seed.
+    Seed(u64),
+}
+
+/// A loaded frozen policy with its backend and the flow loop's buffers.
+pub struct Policy {
+    manifest: Manifest,
+    dir: PathBuf,
+    backend: Box<dyn PolicyBackend>,
+    /// `W_v` packed `[A, d]`, and `b_v`.
+    w_v: PackedMatrix,
+    b_v: Vec<f32>,
+    kernel: Kernel,
+    x: Vec<f32>,
+    hidden: Vec<f32>,
+    patched: Vec<f32>,
+    velocity: Vec<f32>,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy")
+            .field("dir", &self.dir)
+            .field("backend", &self.backend.name())
+            .field("manifest", &self.manifest)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The graphs of a policy directory, prepared for any backend.
+#[derive(Clone, Debug)]
+pub struct PolicyExport {
+    /// The manifest.
+    pub manifest: Manifest,
+    /// The directory.
+    pub dir: PathBuf,
+    /// What a backend needs.
+    pub spec: BackendSpec,
+    /// `W_v` `[A, d]` and `b_v` `[A]`.
+    pub projection: LiftedProjection,
+}
+
+impl PolicyExport {
+    /// Reads the manifest, the graphs and the frozen projection, and checks that every
+    /// graph input is fed.
+    pub fn load(dir: &Path) -> Result<Self, PolicyError> {
+        let manifest = Manifest::load(dir)?;
+        let (h, a, d) = (manifest.horizon, manifest.action_dim, manifest.hidden_dim);
+        let prefix = match &manifest.prefix {
+            Some(file) => {
+                let path = dir.join(file);
+                Some(graph::prepare(&path, graph::read_model(&path)?))
+            }
+            None => None,
+        };
+        let step_path = dir.join(&manifest.step);
+        let step_model = graph::read_model(&step_path)?;
+        let (step, hidden, lifted) = graph::prepare_step(
+            &step_path,
+            step_model,
+            manifest.hidden_output.as_deref(),
+            d,
+            a,
+            manifest.action_proj.is_none(),
+        )?;
+        let projection = match (&manifest.action_proj, lifted) {
+            (Some(file), _) => read_action_proj(&dir.join(file), a, d)?,
+            (None, Some(lifted)) => lifted,
+            (None, None) => unreachable!("prepare_step lifts W_v when there is no action_proj"),
+        };
+
+        // Every input must be fed, with shapes consistent with the manifest.
+        let mut prefix_feeds = Vec::new();
+        if let Some(prefix) = &prefix {
+            for input in &prefix.inputs {
+                let Some(spec) = manifest.observation.iter().find(|o| o.name == input.name) else {
+                    return Err(PolicyError::UnfedInput {
+                        graph: prefix.path.clone(),
+                        input: input.name.clone(),
+                    });
+                };
+                check_declared(&prefix.path, input, &spec.shape)?;
+            }
+        }
+        for input in &step.inputs {
+            let name = input.name.as_str();
+            let from_prefix = prefix
+                .as_ref()
+                .is_some_and(|p| p.outputs.iter().any(|o| o == name));
+            if name == X_T {
+                check_declared(&step.path, input, &[1, h, a])?;
+            } else if name == TIMESTEP {
+                check_declared(&step.path, input, &[1])?;
+            } else if from_prefix {
+                prefix_feeds.push(name.to_string());
+            } else if let Some(spec) = manifest
+                .observation
+                .iter()
+                .find(|o| o.name == name)
+                .filter(|_| prefix.is_none())
+            {
+                check_declared(&step.path, input, &spec.shape)?;
+            } else {
+                return Err(PolicyError::UnfedInput {
+                    graph: step.path.clone(),
+                    input: name.to_string(),
+                });
+            }
+        }
+        let spec = BackendSpec {
+            prefix,
+            step,
+            hidden,
+            observation: manifest.observation.clone(),
+            prefix_feeds,
+            horizon: h,
+            action_dim: a,
+            hidden_dim: d,
+        };
+        Ok(Self {
+            manifest,
+            dir: dir.to_path_buf(),
+            spec,
+            projection,
+        })
+    }
+}
+
+/// A declared static shape must equal the expected one (symbolic dims pass).
+fn check_declared(
+    graph: &Path,
+    input: &graph::GraphInput,
+    expected: &[usize],
+) -> Result<(), PolicyError> {
+    let Some(shape) = &input.shape else {
+        return Ok(());
+    };
+    let matches = shape.len() == expected.len()
+        && shape
+            .iter()
+            .zip(expected)
+            .all(|(d, e)| d.is_none_or(|d| d == *e));
+    if matches {
+        return Ok(());
+    }
+    let show: Vec<String> = shape
+        .iter()
+        .map(|d| d.map_or("?".to_string(), |d| d.to_string()))
+        .collect();
+    Err(PolicyError::InputShape {
+        graph: graph.to_path_buf(),
+        input: input.name.clone(),
+        declared: format!("[{}]", show.join(", ")),
+        expected: format!("{expected:?}"),
+    })
+}
+
+/// Reads `action_proj.weight` [A, d] and `action_proj.bias` [A] (F32/BF16/F16).
+fn read_action_proj(path: &Path, a: usize, d: usize) -> Result<LiftedProjection, PolicyError> {
+    let err = |reason: String| PolicyError::ActionProj {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+    let file = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| err(format!("not valid safetensors: {e}")))?;
+    let take = |name: &str, shape: &[usize]| -> Result<Vec<f32>, PolicyError> {
+        let view = file
+            .tensor(name)
+            .map_err(|_| err(format!("tensor `{name}` is missing")))?;
+        if view.shape() != shape {
+            return Err(err(format!(
+                "tensor `{name}` has shape {:?}, expected {shape:?}",
+                view.shape()
+            )));
+        }
+        crate::reb::decode_weights(name, view.dtype(), view.data()).map_err(|e| err(e.to_string()))
+    };
+    Ok(LiftedProjection {
+        weight: take("action_proj.weight", &[a, d])?,
+        bias: take("action_proj.bias", &[a])?,
+    })
+}
+
+impl Policy {
+    /// Loads a policy directory and creates the backend of `kind`.
+    pub fn load(dir: &Path, kind: BackendKind) -> Result<Self, PolicyError> {
+        let export = PolicyExport::load(dir)?;
+        let backend = backend::create(kind, &export.spec)?;
+        Ok(Self::with_backend(export, backend))
+    }
+
+    /// A policy over an already created backend (e.g. a plugin).
+    pub fn with_backend(export: PolicyExport, backend: Box<dyn PolicyBackend>) -> Self {
+        let m = &export.manifest;
+        let (h, a, d) = (m.horizon, m.action_dim, m.hidden_dim);
+        Self {
+            w_v: PackedMatrix::pack(&export.projection.weight, a, d),
+            b_v: export.projection.bias,
+            kernel: Kernel::detect(),
+            x: vec![0.0; h * a],
+            hidden: vec![0.0; h * d],
+            patched: vec![0.0; h * d],
+            velocity: vec![0.0; h * a],
+            manifest: export.manifest,
+            dir: export.dir,
+            backend,
+        }
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The policy directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The backend's name.
+    pub fn backend_name(&self) -> &str {
+        self.backend.name()
+    }
+
+    /// Produces one chunk. With `patcher` the REB patches every step (Top-1); without it
+    /// the base policy runs, so both can be compared on the same noise.
+    pub fn infer(
+        &mut self,
+        observation: &Observation,
+        noise: Noise<'_>,
+        mut patcher: Option<&mut Patcher>,
+    ) -> Result<Chunk, PolicyError> {
+        let started = Instant::now();
+        let m = &self.manifest;
+        let (h, a, d, n) = (m.horizon, m.action_dim, m.hidden_dim, m.num_steps);
+        observation.check(&m.observation)?;
+        if let Some(p) = patcher.as_deref() {
+            let dims = p.reb().dims();
+            if dims.hidden_dim != d {
+                return Err(PolicyError::RebMismatch {
+                    reb: dims.hidden_dim,
+                    policy: d,
+                });
+            }
+            if p.options().max_rows < h {
+                return Err(PolicyError::PatcherTooSmall {
+                    max_rows: p.options().max_rows,
+                    horizon: h,
+                });
+            }
+        }
+        match noise {
+            Noise::Given(values) => {
+                if values.len() != h * a || values.iter().any(|v| !v.is_finite()) {
+                    return Err(PolicyError::Noise {
+                        expected: h * a,
+                        found: values.len(),
+                        non_finite: values.iter().any(|v| !v.is_finite()),
+                    });
+                }
+                self.x.copy_from_slice(values);
+            }
+            Noise::Seed(seed) => {
+                let mut rng = crate::reb::Rng::new(seed);
+                self.x.iter_mut().for_each(|x| *x = rng.normal());
+            }
+        }
+
+        let mut timings = ChunkTimings::default();
+        let began = Instant::now();
+        self.backend.run_prefix(observation)?;
+        timings.prefix = began.elapsed();
+
+        let dt = -1.0 / n as f32;
+        let mut routes = Vec::with_capacity(n);
+        let mut probs = Vec::with_capacity(n);
+        let mut num_routes = 0;
+        for i in 0..n {
+            let t = 1.0 - i as f32 / n as f32;
+            let began = Instant::now();
+            self.backend
+                .run_step(observation, &self.x, t, &mut self.hidden)?;
+            timings.steps.push(began.elapsed());
+
+            let began = Instant::now();
+            let z: &[f32] = match patcher.as_deref_mut() {
+                Some(p) => {
+                    let info: PatchInfo = p
+                        .patch(&self.hidden, h, d, None, Some(&mut self.patched))
+                        .map_err(|source| PolicyError::Patch { step: i, source })?;
+                    routes.push(info.route);
+                    probs.push(info.probs);
+                    num_routes = info.num_routes as usize;
+                    &self.patched
+                }
+                None => {
+                    routes.push(0);
+                    &self.hidden
+                }
+            };
+            self.kernel
+                .matmul(z, h, &self.w_v, Some(&self.b_v), &mut self.velocity);
+            for (x, v) in self.x.iter_mut().zip(&self.velocity) {
+                *x += dt * v;
+            }
+            timings.patches.push(began.elapsed());
+        }
+
+        let robot = &m.robot_action_dims;
+        let mut actions = Vec::with_capacity(h * robot.len());
+        for row in self.x.chunks_exact(a) {
+            for &j in robot {
+                let x = row[j];
+                actions.push(match (m.q01.get(j), m.q99.get(j)) {
+                    (Some(&lo), Some(&hi)) => (x + 1.0) / 2.0 * (hi - lo + 1e-6) + lo,
+                    _ => x,
+                });
+            }
+        }
+        timings.total = started.elapsed();
+        Ok(Chunk {
+            actions,
+            robot_dims: robot.len(),
+            actions_normalized: self.x.clone(),
+            routes,
+            probs,
+            num_routes,
+            timings,
+        })
+    }
+}
