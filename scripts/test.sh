@@ -30,4 +30,5 @@ rustup component add rustfmt clippy >/dev/null 2>&1 || true
 cargo fmt --all --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
 .venv/bin/python tests/reference/test_reference.py
+.venv/bin/python tests/reference/test_policy_reference.py
 cargo test --workspace --locked

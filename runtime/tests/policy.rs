@@ -21,7 +21,10 @@ fn goldens() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
-        reference_script("policy_reference.py", &["goldens", "--out", dir.path().to_str().unwrap()]);
+        reference_script(
+            "policy_reference.py",
+            &["goldens", "--out", dir.path().to_str().unwrap()],
+        );
         dir
     })
     .path()
@@ -46,7 +49,8 @@ struct Case {
 
 fn cases() -> Vec<Case> {
     let dir = goldens();
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
     let list = json.as_array().unwrap();
     assert!(list.len() >= 15, "expected the full golden set");
     list.iter()
@@ -66,7 +70,8 @@ fn both_backends_reproduce_the_onnxruntime_reference() {
     for backend in backends() {
         for case in cases() {
             let what = format!("{} on {}", backend.name(), case.name);
-            let mut policy = Policy::load(&case.policy, backend).unwrap_or_else(|e| panic!("{what}: {e}"));
+            let mut policy =
+                Policy::load(&case.policy, backend).unwrap_or_else(|e| panic!("{what}: {e}"));
             let m = policy.manifest().clone();
             let obs = Observation::load(&case.obs, &m.observation).unwrap();
             let noise = failpatch::tensor_file::read_f32(&case.noise, "noise").unwrap();
@@ -78,9 +83,16 @@ fn both_backends_reproduce_the_onnxruntime_reference() {
                 .infer(&obs, Noise::Given(&noise.values), patcher.as_mut())
                 .unwrap_or_else(|e| panic!("{what}: {e}"));
             let routes: Vec<f64> = chunk.routes.iter().map(|&r| r as f64).collect();
-            assert_eq!(routes, read(&case.expected, "routes").data, "{what}: routes");
+            assert_eq!(
+                routes,
+                read(&case.expected, "routes").data,
+                "{what}: routes"
+            );
             let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
-            for (name, got) in [("actions", &chunk.actions), ("actions_normalized", &chunk.actions_normalized)] {
+            for (name, got) in [
+                ("actions", &chunk.actions),
+                ("actions_normalized", &chunk.actions_normalized),
+            ] {
                 let want = read(&case.expected, name);
                 let e = rel_err(&f64s(got), &want.data);
                 assert!(e <= TOLERANCE, "{what}: {name} relative error {e:e}");
@@ -89,7 +101,11 @@ fn both_backends_reproduce_the_onnxruntime_reference() {
             if case.reb.is_some() {
                 assert_eq!(chunk.probs.len(), m.num_steps);
                 let want = read(&case.expected, "probs").data;
-                let got: Vec<f64> = chunk.probs.iter().flat_map(|p| p[..chunk.num_routes].iter().map(|&x| x as f64)).collect();
+                let got: Vec<f64> = chunk
+                    .probs
+                    .iter()
+                    .flat_map(|p| p[..chunk.num_routes].iter().map(|&x| x as f64))
+                    .collect();
                 assert!(rel_err(&got, &want) <= TOLERANCE, "{what}: probs");
             }
         }
@@ -98,7 +114,10 @@ fn both_backends_reproduce_the_onnxruntime_reference() {
 
 #[test]
 fn the_base_policy_is_reproducible_and_a_seed_gives_fixed_noise() {
-    let case = cases().into_iter().find(|c| c.name == "small1_base").unwrap();
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "small1_base")
+        .unwrap();
     let mut policy = Policy::load(&case.policy, BackendKind::Tract).unwrap();
     let obs = Observation::load(&case.obs, &policy.manifest().observation.clone()).unwrap();
     let a = policy.infer(&obs, Noise::Seed(5), None).unwrap();
@@ -124,7 +143,8 @@ fn broken_copy(variant: &str) -> (tempfile::TempDir, PathBuf) {
 
 fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>)) {
     let path = dir.join("policy.json");
-    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     edit(json.as_object_mut().unwrap());
     std::fs::write(path, serde_json::to_string_pretty(&json).unwrap()).unwrap();
 }
@@ -143,30 +163,118 @@ fn malformed_policy_directories_get_typed_errors() {
     assert!(e.to_string().contains("policy.json"), "{e}");
 
     // Each required key, removed.
-    for key in ["format", "version", "horizon", "action_dim", "hidden_dim", "num_steps", "n_exec", "prefix", "step", "observation", "norm", "robot_action_dims"] {
+    for key in [
+        "format",
+        "version",
+        "horizon",
+        "action_dim",
+        "hidden_dim",
+        "num_steps",
+        "n_exec",
+        "prefix",
+        "step",
+        "observation",
+        "norm",
+        "robot_action_dims",
+    ] {
         let (_t, dir) = broken_copy(small);
         edit_manifest(&dir, |m| {
             m.remove(key);
         });
         let e = load_err(&dir);
-        assert!(matches!(&e, PolicyError::Manifest(failpatch::policy::ManifestError::MissingKey { key: k }) if k == key), "{key}: {e}");
+        assert!(
+            matches!(&e, PolicyError::Manifest(failpatch::policy::ManifestError::MissingKey { key: k }) if k == key),
+            "{key}: {e}"
+        );
     }
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Map<String, serde_json::Value>)>, &str)> = vec![
-        ("format", Box::new(|m| { m.insert("format".into(), "onnx".into()); }), "`format` is invalid"),
-        ("version", Box::new(|m| { m.insert("version".into(), 2.into()); }), "version 1"),
-        ("horizon", Box::new(|m| { m.insert("horizon".into(), (-3).into()); }), "`horizon` is invalid"),
-        ("robot dims", Box::new(|m| { m.insert("robot_action_dims".into(), serde_json::json!([0, 99])); }), "column 99"),
-        ("norm", Box::new(|m| { m.insert("norm".into(), serde_json::json!({"q01": [0.0], "q99": [1.0, 2.0]})); }), "same length"),
-        ("dtype", Box::new(|m| { m["observation"]["lang_tokens"]["dtype"] = "u8".into(); }), "observation.lang_tokens.dtype"),
-        ("hidden", Box::new(|m| { m.insert("hidden_output".into(), "no_such_tensor".into()); }), "no_such_tensor"),
-        ("unfed", Box::new(|m| {
-            let obs = m["observation"].as_object_mut().unwrap();
-            let v = obs.remove("lang_mask").unwrap();
-            obs.insert("language_mask".into(), v);
-        }), "lang_mask"),
-        ("obs shape", Box::new(|m| { m["observation"]["lang_tokens"]["shape"] = serde_json::json!([1, 7]); }), "lang_tokens"),
-        ("horizon mismatch", Box::new(|m| { m.insert("horizon".into(), 9.into()); m.insert("n_exec".into(), 4.into()); }), "x_t"),
-        ("step file", Box::new(|m| { m.insert("step".into(), "missing.onnx".into()); }), "missing.onnx"),
+    let cases: Vec<(
+        &str,
+        Box<dyn Fn(&mut serde_json::Map<String, serde_json::Value>)>,
+        &str,
+    )> = vec![
+        (
+            "format",
+            Box::new(|m| {
+                m.insert("format".into(), "onnx".into());
+            }),
+            "`format` is invalid",
+        ),
+        (
+            "version",
+            Box::new(|m| {
+                m.insert("version".into(), 2.into());
+            }),
+            "version 1",
+        ),
+        (
+            "horizon",
+            Box::new(|m| {
+                m.insert("horizon".into(), (-3).into());
+            }),
+            "`horizon` is invalid",
+        ),
+        (
+            "robot dims",
+            Box::new(|m| {
+                m.insert("robot_action_dims".into(), serde_json::json!([0, 99]));
+            }),
+            "column 99",
+        ),
+        (
+            "norm",
+            Box::new(|m| {
+                m.insert(
+                    "norm".into(),
+                    serde_json::json!({"q01": [0.0], "q99": [1.0, 2.0]}),
+                );
+            }),
+            "same length",
+        ),
+        (
+            "dtype",
+            Box::new(|m| {
+                m["observation"]["lang_tokens"]["dtype"] = "u8".into();
+            }),
+            "observation.lang_tokens.dtype",
+        ),
+        (
+            "hidden",
+            Box::new(|m| {
+                m.insert("hidden_output".into(), "no_such_tensor".into());
+            }),
+            "no_such_tensor",
+        ),
+        (
+            "unfed",
+            Box::new(|m| {
+                let obs = m["observation"].as_object_mut().unwrap();
+                let v = obs.remove("lang_mask").unwrap();
+                obs.insert("language_mask".into(), v);
+            }),
+            "lang_mask",
+        ),
+        (
+            "obs shape",
+            Box::new(|m| {
+                m["observation"]["lang_tokens"]["shape"] = serde_json::json!([1, 7]);
+            }),
+            "lang_tokens",
+        ),
+        (
+            "horizon mismatch",
+            Box::new(|m| {
+                m.insert("horizon".into(), 9.into());
+                m.insert("n_exec".into(), 4.into());
+            }),
+            "x_t",
+        ),
+        (
+            "step file",
+            Box::new(|m| {
+                m.insert("step".into(), "missing.onnx".into());
+            }),
+            "missing.onnx",
+        ),
     ];
     for (what, edit, needle) in cases {
         let (_t, dir) = broken_copy(small);
@@ -177,9 +285,16 @@ fn malformed_policy_directories_get_typed_errors() {
 
     // Corrupt and truncated ONNX files, a broken action_proj.
     let (_t, dir) = broken_copy(small);
-    std::fs::write(dir.join("step.onnx"), b"\x08\x01garbage that is not protobuf \xff\xff\xff").unwrap();
+    std::fs::write(
+        dir.join("step.onnx"),
+        b"\x08\x01garbage that is not protobuf \xff\xff\xff",
+    )
+    .unwrap();
     let e = load_err(&dir);
-    assert!(e.to_string().contains("step.onnx") && e.to_string().contains("not a valid ONNX model"), "{e}");
+    assert!(
+        e.to_string().contains("step.onnx") && e.to_string().contains("not a valid ONNX model"),
+        "{e}"
+    );
     let (_t, dir) = broken_copy(small);
     let bytes = std::fs::read(dir.join("prefix.onnx")).unwrap();
     std::fs::write(dir.join("prefix.onnx"), &bytes[..bytes.len() / 2]).unwrap();
@@ -201,23 +316,117 @@ fn malformed_policy_directories_get_typed_errors() {
 
 #[test]
 fn bad_observations_noise_and_rebs_are_rejected() {
-    let case = cases().into_iter().find(|c| c.name == "small1_base").unwrap();
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "small1_base")
+        .unwrap();
     let mut policy = Policy::load(&case.policy, BackendKind::Tract).unwrap();
     let m = policy.manifest().clone();
     let obs = Observation::load(&case.obs, &m.observation).unwrap();
     let mut nan = obs.clone();
-    if let failpatch::policy::TensorData::F32(v) = &mut nan.tensors.iter_mut().find(|t| t.name == "image_0").unwrap().data {
+    if let failpatch::policy::TensorData::F32(v) = &mut nan
+        .tensors
+        .iter_mut()
+        .find(|t| t.name == "image_0")
+        .unwrap()
+        .data
+    {
         v[3] = f32::NAN;
     }
-    assert!(matches!(policy.infer(&nan, Noise::Seed(0), None), Err(PolicyError::Observation(_))));
+    assert!(matches!(
+        policy.infer(&nan, Noise::Seed(0), None),
+        Err(PolicyError::Observation(_))
+    ));
     let mut missing = obs.clone();
     missing.tensors.retain(|t| t.name != "lang_tokens");
-    assert!(matches!(policy.infer(&missing, Noise::Seed(0), None), Err(PolicyError::Observation(_))));
-    assert!(matches!(policy.infer(&obs, Noise::Given(&[0.0; 3]), None), Err(PolicyError::Noise { .. })));
-    let wrong = failpatch::reb::InitOptions { hidden_dim: 32, expert_dim: 8, num_experts: 2, action_dim: 0, ..Default::default() };
-    let mut patcher = Patcher::new(Arc::new(Reb::from_bytes(&wrong.to_bytes().unwrap()).unwrap()), 50).unwrap();
-    let e = policy.infer(&obs, Noise::Seed(0), Some(&mut patcher)).unwrap_err();
-    assert!(matches!(e, PolicyError::RebMismatch { reb: 32, policy: 64 }), "{e}");
+    assert!(matches!(
+        policy.infer(&missing, Noise::Seed(0), None),
+        Err(PolicyError::Observation(_))
+    ));
+    assert!(matches!(
+        policy.infer(&obs, Noise::Given(&[0.0; 3]), None),
+        Err(PolicyError::Noise { .. })
+    ));
+    let wrong = failpatch::reb::InitOptions {
+        hidden_dim: 32,
+        expert_dim: 8,
+        num_experts: 2,
+        action_dim: 0,
+        ..Default::default()
+    };
+    let mut patcher = Patcher::new(
+        Arc::new(Reb::from_bytes(&wrong.to_bytes().unwrap()).unwrap()),
+        50,
+    )
+    .unwrap();
+    let e = policy
+        .infer(&obs, Noise::Seed(0), Some(&mut patcher))
+        .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PolicyError::RebMismatch {
+                reb: 32,
+                policy: 64
+            }
+        ),
+        "{e}"
+    );
     // The policy still works after every rejection.
     assert!(policy.infer(&obs, Noise::Seed(0), None).is_ok());
+}
+
+#[test]
+fn cli_run_writes_contract_0_outputs_and_explains_a_missing_ort_library() {
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "small2_reb_mixed")
+        .unwrap();
+    let out_dir = tempfile::tempdir().unwrap();
+    for backend in backends() {
+        let out = out_dir
+            .path()
+            .join(format!("{}.safetensors", backend.name()));
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_failpatch"))
+            .args(["run", "--backend", backend.name(), "--policy"])
+            .arg(&case.policy)
+            .arg("--reb")
+            .arg(case.reb.as_ref().unwrap())
+            .arg("--obs")
+            .arg(&case.obs)
+            .arg("--noise")
+            .arg(&case.noise)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let actions = read(&out, "actions");
+        assert_eq!(actions.shape, vec![20, 14]);
+        assert!(rel_err(&actions.data, &read(&case.expected, "actions").data) <= TOLERANCE);
+        assert_eq!(read(&out, "actions_normalized").shape, vec![20, 14]);
+        assert_eq!(
+            read(&out, "routes").data,
+            read(&case.expected, "routes").data
+        );
+    }
+    if cfg!(feature = "ort") {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_failpatch"))
+            .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+            .args(["run", "--backend", "ort", "--policy"])
+            .arg(&case.policy)
+            .arg("--obs")
+            .arg(&case.obs)
+            .arg("--out")
+            .arg(out_dir.path().join("x"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success());
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(
+            err.contains("pip install onnxruntime==1.31.*") && err.contains("/nonexistent"),
+            "{err}"
+        );
+    }
 }
