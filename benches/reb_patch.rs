@@ -1,1 +1,136 @@
-fn main() {}
+//! Benchmarks of the patch hot path at the paper's shapes (H = 50, d = 1024, d_e = 704,
+//! A = 32), one thread.
+//!
+//! * `gemm`: the three GEMMs of a patched step for every kernel this CPU supports, and
+//!   nalgebra's `DMatrix::gemm` on the same shapes as the documented comparison.
+//! * `patch`: the full `Patcher::patch` for the Null route and an expert route.
+//!
+//! Run with `cargo bench --bench reb_patch` (about a minute).
+
+use criterion::measurement::WallTime;
+use criterion::{criterion_group, criterion_main, BenchmarkGroup, BenchmarkId, Criterion};
+use failpatch::kernels::{Kernel, PackedGateUp, PackedMatrix};
+use failpatch::reb::InitOptions;
+use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
+use nalgebra::DMatrix;
+use std::hint::black_box;
+use std::sync::Arc;
+use std::time::Duration;
+
+const H: usize = 50;
+const D: usize = 1024;
+const DE: usize = 704;
+const A: usize = 32;
+
+/// Deterministic values in [-scale/2, scale/2).
+fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5) * scale
+        })
+        .collect()
+}
+
+/// A group sized to run quickly: 1 s warm-up, 3 s of measurement, 50 samples.
+fn configure<'a>(c: &'a mut Criterion, name: &str) -> BenchmarkGroup<'a, WallTime> {
+    let mut group = c.benchmark_group(name);
+    group
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_secs(1))
+        .sample_size(50);
+    group
+}
+
+fn gemm(c: &mut Criterion) {
+    let z = values(H * D, 1, 2.0);
+    let (gate, up) = (values(DE * D, 2, 0.1), values(DE * D, 3, 0.1));
+    let down = values(D * DE, 4, 0.1);
+    let (w_v, b_v) = (values(A * D, 5, 0.1), values(A, 6, 0.1));
+    let gate_up = PackedGateUp::pack(&gate, &up, DE, D);
+    let down_p = PackedMatrix::pack(&down, D, DE);
+    let w_v_p = PackedMatrix::pack(&w_v, A, D);
+    let hidden = values(H * DE, 7, 1.0);
+
+    let mut group = configure(c, "gemm");
+    for kernel in [Kernel::Avx512, Kernel::Avx2, Kernel::Portable] {
+        if !kernel.is_supported() {
+            continue;
+        }
+        let mut h_out = vec![0.0f32; H * DE];
+        group.bench_function(BenchmarkId::new("swiglu_50x1024x704", kernel.name()), |b| {
+            b.iter(|| kernel.swiglu(black_box(&z), H, &gate_up, &mut h_out))
+        });
+        let mut d_out = vec![0.0f32; H * D];
+        group.bench_function(BenchmarkId::new("down_50x704x1024", kernel.name()), |b| {
+            b.iter(|| kernel.matmul(black_box(&hidden), H, &down_p, None, &mut d_out))
+        });
+        let mut v_out = vec![0.0f32; H * A];
+        group.bench_function(BenchmarkId::new("w_v_50x1024x32", kernel.name()), |b| {
+            b.iter(|| kernel.matmul(black_box(&z), H, &w_v_p, Some(&b_v), &mut v_out))
+        });
+    }
+
+    // nalgebra's f32 `gemm` calls `matrixmultiply::sgemm` for these sizes (single
+    // threaded: its `threading` feature is off). Unlike our kernels it allocates its
+    // packing buffers on every call (`make_packing_buffer` -> `Alloc::new`) and packs
+    // both operands each time, since it cannot keep the weights packed between calls.
+    // Matrices are column-major; the shapes are those of `Y = X W^T`.
+    let za = DMatrix::from_row_slice(H, D, &z);
+    let gate_t = DMatrix::from_row_slice(DE, D, &gate).transpose(); // [D, DE]
+    let up_t = DMatrix::from_row_slice(DE, D, &up).transpose();
+    let down_t = DMatrix::from_row_slice(D, DE, &down).transpose(); // [DE, D]
+    let w_v_t = DMatrix::from_row_slice(A, D, &w_v).transpose(); // [D, A]
+    let ha = DMatrix::from_row_slice(H, DE, &hidden);
+    let (mut g_out, mut u_out) = (DMatrix::<f32>::zeros(H, DE), DMatrix::<f32>::zeros(H, DE));
+    group.bench_function(BenchmarkId::new("swiglu_50x1024x704", "nalgebra"), |b| {
+        b.iter(|| {
+            // Two GEMMs and the SiLU(gate) * up epilogue in place.
+            g_out.gemm(1.0, black_box(&za), &gate_t, 0.0);
+            u_out.gemm(1.0, black_box(&za), &up_t, 0.0);
+            g_out.zip_apply(&u_out, |g, u| *g = failpatch::kernels::silu(*g) * u);
+        })
+    });
+    let mut d_out = DMatrix::<f32>::zeros(H, D);
+    group.bench_function(BenchmarkId::new("down_50x704x1024", "nalgebra"), |b| {
+        b.iter(|| d_out.gemm(1.0, black_box(&ha), &down_t, 0.0))
+    });
+    let mut v_out = DMatrix::<f32>::zeros(H, A);
+    group.bench_function(BenchmarkId::new("w_v_50x1024x32", "nalgebra"), |b| {
+        b.iter(|| v_out.gemm(1.0, black_box(&za), &w_v_t, 0.0))
+    });
+    group.finish();
+}
+
+fn patch(c: &mut Criterion) {
+    let bytes = InitOptions::default()
+        .to_bytes()
+        .expect("the default REB shapes are valid");
+    let reb = Arc::new(Reb::from_bytes(&bytes).expect("a freshly written REB loads"));
+    let z = values(H * D, 8, 2.0);
+    let mut action = vec![0.0f32; H * A];
+
+    let mut group = configure(c, "patch");
+    for (name, route_mode) in [("null", RouteMode::Null), ("expert1", RouteMode::Expert(1))] {
+        let options = PatcherOptions {
+            max_rows: H,
+            max_patch_norm: None,
+            route_mode,
+        };
+        let mut patcher = Patcher::with_options(Arc::clone(&reb), options).expect("valid options");
+        group.bench_function(BenchmarkId::new(name, reb.kernel().name()), |b| {
+            b.iter(|| {
+                patcher
+                    .patch(black_box(&z), H, D, Some(&mut action), None)
+                    .expect("valid input")
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, gemm, patch);
+criterion_main!(benches);
