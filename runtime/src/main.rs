@@ -6,7 +6,8 @@
 use clap::{Parser, Subcommand, ValueEnum};
 use failpatch::backend::BackendKind;
 use failpatch::latency::LatencySummary;
-use failpatch::policy::{Noise, Observation, Policy, PolicyExport};
+use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
+use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
 use failpatch::reb::{InitOptions, WeightDtype};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
@@ -28,11 +29,27 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the main job on the embedded default (no files, no network).
+    /// Run the main job on the embedded default (no files, no network): the generated
+    /// pi0.5-shaped test policy with a seeded REB, on every available backend.
     Demo {
-        /// Number of chunks to simulate.
-        #[arg(long, default_value_t = 20)]
+        /// Number of chunks per backend.
+        #[arg(long, default_value_t = 4)]
         chunks: usize,
+    },
+    /// Write the pi0.5-shaped test policy (contract 2) into a directory.
+    ExportTestPolicy {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Export variant.
+        #[arg(long, value_enum, default_value_t = VariantArg::Split)]
+        variant: VariantArg,
+        /// Weight seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Use small shapes (H=8, A=6, d=64, ...) instead of pi0.5's.
+        #[arg(long)]
+        small: bool,
     },
     /// Show what a REB file holds: shapes, dtypes, parameter counts.
     Inspect {
@@ -131,8 +148,22 @@ enum Scenario {
     PatchNull,
     /// Expert 1 forced: router, one SwiGLU expert on every row, W_v.
     PatchExpert,
-    /// Both.
+    /// One chunk of the test policy (prefix, 10 steps, 10 patches) per backend.
+    PolicyChunk,
+    /// All of the above.
     All,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum VariantArg {
+    /// prefix.onnx + step.onnx ending at action_hidden, W_v in action_proj.safetensors.
+    Split,
+    /// An ordinary export: step ends in a Gemm action_out_proj and outputs v_t.
+    Gemm,
+    /// An ordinary export with MatMul + Add as action_out_proj.
+    Matmul,
+    /// No prefix graph: the step takes the observation.
+    Noprefix,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -161,6 +192,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo { chunks } => demo(chunks),
+        Command::ExportTestPolicy {
+            out,
+            variant,
+            seed,
+            small,
+        } => export_test_policy(&out, variant, seed, small),
         Command::Inspect { file } => inspect(&file),
         Command::Run {
             policy,
@@ -214,6 +251,7 @@ fn main() -> ExitCode {
             action_dim,
             seed,
             zero_down,
+            null_bias: 2.0,
             dtype: match dtype {
                 DtypeArg::F32 => WeightDtype::F32,
                 DtypeArg::Bf16 => WeightDtype::BF16,
@@ -431,94 +469,168 @@ fn patch(
     Ok(())
 }
 
-/// The embedded default: the paper's REB shapes with seeded weights, patching a
-/// simulated policy's denoising steps (N = 10 per chunk, H = 50 rows).
+fn export_test_policy(
+    out: &Path,
+    variant: VariantArg,
+    seed: u64,
+    small: bool,
+) -> Result<(), String> {
+    let mut options = if small {
+        small_test_policy()
+    } else {
+        TestPolicyOptions::default()
+    };
+    options.seed = seed;
+    options.variant = match variant {
+        VariantArg::Split => TestPolicyVariant::Split,
+        VariantArg::Gemm => TestPolicyVariant::OrdinaryGemm,
+        VariantArg::Matmul => TestPolicyVariant::OrdinaryMatMul,
+        VariantArg::Noprefix => TestPolicyVariant::NoPrefix,
+    };
+    write_test_policy(out, &options).map_err(|e| e.to_string())?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// Small shapes for quick checks (TEST_POLICY.md's parameters, scaled down).
+fn small_test_policy() -> TestPolicyOptions {
+    TestPolicyOptions {
+        horizon: 8,
+        action_dim: 6,
+        hidden_dim: 64,
+        num_steps: 4,
+        width: 32,
+        heads: 2,
+        image: 32,
+        patch: 8,
+        lang: 5,
+        vocab: 16,
+        mlp: 32,
+        time: 16,
+        ..TestPolicyOptions::default()
+    }
+}
+
+/// A seeded observation that follows the manifest: images in [-1, 1], all masks true
+/// but the last language tokens, token ids in 0..vocab.
+fn synthetic_observation(policy: &Policy, seed: u64, vocab: i64) -> Observation {
+    let mut rng = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    let tensors = policy
+        .manifest()
+        .observation
+        .iter()
+        .map(|spec| {
+            let n = spec.len();
+            let data = match spec.dtype {
+                failpatch::policy::ElemType::F32 => {
+                    TensorData::F32((0..n).map(|_| rng.normal().clamp(-1.0, 1.0)).collect())
+                }
+                failpatch::policy::ElemType::F16 => TensorData::F16(
+                    (0..n)
+                        .map(|_| half::f16::from_f32(rng.normal().clamp(-1.0, 1.0)).to_bits())
+                        .collect(),
+                ),
+                failpatch::policy::ElemType::I64 => TensorData::I64(
+                    (0..n)
+                        .map(|_| (rng.normal().abs() * 1e4) as i64 % vocab)
+                        .collect(),
+                ),
+                failpatch::policy::ElemType::I32 => TensorData::I32(
+                    (0..n)
+                        .map(|_| ((rng.normal().abs() * 1e4) as i64 % vocab) as i32)
+                        .collect(),
+                ),
+                failpatch::policy::ElemType::Bool => {
+                    TensorData::Bool((0..n).map(|i| n < 4 || i + 2 < n).collect())
+                }
+            };
+            InputTensor {
+                name: spec.name.clone(),
+                shape: spec.shape.clone(),
+                data,
+            }
+        })
+        .collect();
+    Observation { tensors }
+}
+
+/// The embedded default: the generated pi0.5-shaped test policy (H = 50, A = 32,
+/// d = 1024, N = 10) patched by a seeded REB with the paper's shapes, on each backend.
 fn demo(chunks: usize) -> Result<(), String> {
-    const STEPS: usize = 10;
-    let options = InitOptions::default();
-    let started = Instant::now();
-    let reb = Reb::from_bytes(&options.to_bytes().map_err(|e| e.to_string())?)
-        .map_err(|e| e.to_string())?;
+    let dir = std::env::temp_dir().join(format!("failpatch-demo-{}", std::process::id()));
+    let options = TestPolicyOptions::default();
+    write_test_policy(&dir, &options).map_err(|e| e.to_string())?;
+    let result = demo_in(&dir, chunks, options.vocab as i64);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
+fn demo_in(dir: &Path, chunks: usize, vocab: i64) -> Result<(), String> {
+    let reb = Reb::from_bytes(
+        &InitOptions::default()
+            .to_bytes()
+            .map_err(|e| e.to_string())?,
+    )
+    .map_err(|e| e.to_string())?;
     let reb = Arc::new(reb);
     let dims = reb.dims();
     println!(
-        "failpatch {} demo: REB d = {}, d_e = {}, K = {}, A = {} ({} expert parameters), kernel {}, built in {:.2} s",
+        "failpatch {} demo: test policy (H = 50, A = 32, d = 1024, N = 10) + REB (d_e = {}, K = {}, {} expert parameters, kernel {})",
         failpatch::VERSION,
-        dims.hidden_dim,
         dims.expert_dim,
         dims.num_experts,
-        dims.action_dim,
         dims.expert_params(),
-        reb.kernel().name(),
-        started.elapsed().as_secs_f64()
+        reb.kernel().name()
     );
-    let (rows, d, a) = (50, dims.hidden_dim, dims.action_dim);
-    let mut patcher = Patcher::new(reb.clone(), rows).map_err(|e| e.to_string())?;
-    let mut base = Patcher::with_options(
-        reb,
-        PatcherOptions {
-            route_mode: RouteMode::Null,
-            ..PatcherOptions::default()
-        },
-    )
-    .map_err(|e| e.to_string())?;
-
-    // Simulated action hidden states: a per-chunk context direction (the observation)
-    // plus a per-step component that shrinks as the flow approaches t = 0.
-    let mut rng = Rng(0x5EED);
-    let mut hidden = vec![0.0f32; rows * d];
-    let mut action = vec![0.0f32; rows * a];
-    let mut base_action = vec![0.0f32; rows * a];
-    let (mut null_times, mut expert_times) = (Vec::new(), Vec::new());
-    let mut route_counts = vec![0usize; dims.num_routes()];
-    for chunk in 0..chunks {
-        let context: Vec<f32> = (0..d).map(|_| rng.normal()).collect();
-        let mut routes = Vec::with_capacity(STEPS);
-        let mut shift = 0.0f32;
-        for step in 0..STEPS {
-            let t = 1.0 - step as f32 / STEPS as f32;
-            for (i, z) in hidden.iter_mut().enumerate() {
-                *z = context[i % d] + t * rng.normal();
+    for backend in [BackendKind::Tract, BackendKind::Ort] {
+        let mut policy = match Policy::load(dir, backend) {
+            Ok(p) => p,
+            Err(e) if backend == BackendKind::Ort => {
+                println!("\n[{}] skipped: {e}", backend.name());
+                continue;
             }
-            let began = Instant::now();
-            let info = patcher
-                .patch(&hidden, rows, d, Some(&mut action), None)
-                .map_err(|e| e.to_string())?;
-            let took = began.elapsed();
-            base.patch(&hidden, rows, d, Some(&mut base_action), None)
-                .map_err(|e| e.to_string())?;
-            if info.route == 0 {
-                null_times.push(took);
-            } else {
-                expert_times.push(took);
-            }
-            route_counts[info.route as usize] += 1;
-            routes.push(info.route);
-            let diff = action
-                .iter()
-                .zip(&base_action)
-                .map(|(x, y)| (x - y) * (x - y))
-                .sum::<f32>()
-                .sqrt();
-            shift = shift.max(diff);
-        }
+            Err(e) => return Err(e.to_string()),
+        };
+        let mut patcher =
+            Patcher::new(reb.clone(), policy.manifest().horizon).map_err(|e| e.to_string())?;
         println!(
-            "chunk {chunk:3}: routes {:?}  max ||v_patched - v_base|| = {shift:.3}",
-            routes
+            "\n[{}] routes per denoising step (0 = Null), and the patch's effect on the chunk",
+            backend.name()
         );
-    }
-    println!(
-        "route use over {} steps: {:?}",
-        chunks * STEPS,
-        route_counts
-    );
-    for (label, times) in [
-        ("null route  ", &mut null_times),
-        ("expert route", &mut expert_times),
-    ] {
-        match LatencySummary::from_samples(times, Some(Duration::from_micros(2000))) {
-            Some(s) => println!("{label}: {}  over 2 ms: {}", s.line(), s.misses),
-            None => println!("{label}: not taken"),
+        let (mut prefix, mut steps, mut patches, mut totals) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for chunk in 0..chunks {
+            let observation = synthetic_observation(&policy, chunk as u64, vocab);
+            let patched = policy
+                .infer(&observation, Noise::Seed(chunk as u64), Some(&mut patcher))
+                .map_err(|e| e.to_string())?;
+            let base = policy
+                .infer(&observation, Noise::Seed(chunk as u64), None)
+                .map_err(|e| e.to_string())?;
+            let shift = patched
+                .actions
+                .iter()
+                .zip(&base.actions)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            println!(
+                "  chunk {chunk}: routes {:?}  max |action patched - base| = {shift:.4}",
+                patched.routes
+            );
+            prefix.push(patched.timings.prefix);
+            steps.extend(patched.timings.steps.iter().copied());
+            patches.extend(patched.timings.patches.iter().copied());
+            totals.push(patched.timings.total);
+        }
+        for (label, samples) in [
+            ("prefix", &mut prefix),
+            ("step  ", &mut steps),
+            ("patch ", &mut patches),
+            ("chunk ", &mut totals),
+        ] {
+            if let Some(s) = LatencySummary::from_samples(samples, None) {
+                println!("  {label}: {}", s.line());
+            }
         }
     }
     Ok(())
@@ -554,6 +666,12 @@ fn bench(
     let mut rng = Rng(7);
     let z: Vec<f32> = (0..rows * d).map(|_| rng.normal()).collect();
     let mut action = vec![0.0f32; rows * dims.action_dim];
+    if matches!(scenario, Scenario::PolicyChunk | Scenario::All) {
+        bench_policy_chunk(reb.clone(), iters.clamp(1, 50), warmup.clamp(1, 5))?;
+        if scenario == Scenario::PolicyChunk {
+            return Ok(());
+        }
+    }
     let scenarios = [
         (Scenario::PatchNull, RouteMode::Null),
         (Scenario::PatchExpert, RouteMode::Expert(1)),
@@ -590,6 +708,62 @@ fn bench(
         }
     }
     Ok(())
+}
+
+/// Chunks of the test policy on each backend: prefix, per-step graph and per-step patch
+/// (REB + W_v + Euler) times.
+fn bench_policy_chunk(reb: Arc<Reb>, chunks: usize, warmup: usize) -> Result<(), String> {
+    let dir = std::env::temp_dir().join(format!("failpatch-bench-{}", std::process::id()));
+    let options = TestPolicyOptions::default();
+    write_test_policy(&dir, &options).map_err(|e| e.to_string())?;
+    let run = || -> Result<(), String> {
+        for backend in [BackendKind::Tract, BackendKind::Ort] {
+            let mut policy = match Policy::load(&dir, backend) {
+                Ok(p) => p,
+                Err(e) => {
+                    println!("policy-chunk [{}]: skipped: {e}", backend.name());
+                    continue;
+                }
+            };
+            let mut patcher =
+                Patcher::new(reb.clone(), policy.manifest().horizon).map_err(|e| e.to_string())?;
+            let observation = synthetic_observation(&policy, 1, options.vocab as i64);
+            let (mut prefix, mut steps, mut patches, mut totals) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for i in 0..warmup + chunks {
+                let chunk = policy
+                    .infer(&observation, Noise::Seed(i as u64), Some(&mut patcher))
+                    .map_err(|e| e.to_string())?;
+                if i >= warmup {
+                    prefix.push(chunk.timings.prefix);
+                    steps.extend(chunk.timings.steps);
+                    patches.extend(chunk.timings.patches);
+                    totals.push(chunk.timings.total);
+                }
+            }
+            let patch_share = patches.iter().sum::<Duration>().as_secs_f64()
+                / totals.iter().sum::<Duration>().as_secs_f64();
+            println!(
+                "policy-chunk [{}]: {chunks} chunks, patch share of the chunk {:.1} %",
+                backend.name(),
+                100.0 * patch_share
+            );
+            for (label, samples) in [
+                ("prefix", &mut prefix),
+                ("step  ", &mut steps),
+                ("patch ", &mut patches),
+                ("chunk ", &mut totals),
+            ] {
+                if let Some(s) = LatencySummary::from_samples(samples, None) {
+                    println!("  {label}: {}", s.line());
+                }
+            }
+        }
+        Ok(())
+    };
+    let result = run();
+    let _ = std::fs::remove_dir_all(&dir);
+    result
 }
 
 /// A small seeded generator for the demo's simulated hidden states.

@@ -35,6 +35,8 @@ pub struct InitOptions {
     pub zero_down: bool,
     /// Stored dtype.
     pub dtype: WeightDtype,
+    /// Added to the Null route's router bias (how strongly the REB prefers Null).
+    pub null_bias: f32,
 }
 
 impl Default for InitOptions {
@@ -48,6 +50,7 @@ impl Default for InitOptions {
             seed: 0,
             zero_down: false,
             dtype: WeightDtype::F32,
+            null_bias: 2.0,
         }
     }
 }
@@ -130,7 +133,7 @@ impl InitOptions {
     ///
     /// Scales keep the patch a small residual, as after training from the zero-initialised
     /// down projections: gate/up `N(0, 1/d)`, down `N(0, 0.01/d_e)`; the router is
-    /// `N(0, 4/d)` with a +2 bias on the Null route, so Null is the most common route
+    /// `N(0, 4/d)` with `null_bias` (default +2) on the Null route, so Null is the most common route
     /// while different chunks still pick different experts.
     pub fn tensors(&self) -> Result<Vec<NamedTensor>, InitError> {
         let (d, d_e, k, a) = (
@@ -159,7 +162,7 @@ impl InitOptions {
             ),
             NamedTensor::new("router.proj.bias", vec![k + 1], {
                 let mut b = rng.normals(k + 1, 0.0, 0.1);
-                b[0] += 2.0;
+                b[0] += self.null_bias;
                 b
             }),
         ];
