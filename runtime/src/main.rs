@@ -504,7 +504,7 @@ fn small_test_policy() -> TestPolicyOptions {
         image: 32,
         patch: 8,
         lang: 5,
-        vocab: 16,
+        vocab: 256,
         mlp: 32,
         time: 16,
         ..TestPolicyOptions::default()

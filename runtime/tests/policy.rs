@@ -430,3 +430,110 @@ fn cli_run_writes_contract_0_outputs_and_explains_a_missing_ort_library() {
         );
     }
 }
+
+/// `failpatch export-test-policy` (the Rust generator used by the demo) in every variant,
+/// run by both backends, against the onnxruntime reference on the same files.
+#[test]
+fn the_rust_generated_test_policy_matches_the_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let bin = env!("CARGO_BIN_EXE_failpatch");
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(bin).args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let reb = dir.path().join("reb.safetensors");
+    run(&[
+        "init-reb",
+        "--out",
+        reb.to_str().unwrap(),
+        "--hidden-dim",
+        "64",
+        "--expert-dim",
+        "24",
+        "--experts",
+        "3",
+        "--action-dim",
+        "0",
+        "--seed",
+        "9",
+    ]);
+    for (variant, small) in [
+        ("split", true),
+        ("gemm", true),
+        ("matmul", true),
+        ("noprefix", true),
+        ("split", false),
+    ] {
+        let policy = dir.path().join(format!("{variant}-{small}"));
+        let p = policy.to_str().unwrap();
+        let mut args = vec![
+            "export-test-policy",
+            "--out",
+            p,
+            "--variant",
+            variant,
+            "--seed",
+            "3",
+        ];
+        if small {
+            args.push("--small");
+        }
+        run(&args);
+        let (obs, noise, expected) = (
+            policy.join("obs.st"),
+            policy.join("noise.st"),
+            policy.join("expected.st"),
+        );
+        reference_script(
+            "policy_reference.py",
+            &[
+                "make-inputs",
+                "--policy",
+                p,
+                "--seed",
+                "4",
+                "--out-obs",
+                obs.to_str().unwrap(),
+                "--out-noise",
+                noise.to_str().unwrap(),
+            ],
+        );
+        let mut chunk_args = vec![
+            "chunk",
+            "--policy",
+            p,
+            "--obs",
+            obs.to_str().unwrap(),
+            "--noise",
+            noise.to_str().unwrap(),
+            "--out",
+            expected.to_str().unwrap(),
+        ];
+        if small {
+            chunk_args.extend(["--reb", reb.to_str().unwrap()]);
+        }
+        reference_script("policy_reference.py", &chunk_args);
+        for backend in backends() {
+            let what = format!("{} on {variant} (small: {small})", backend.name());
+            let mut policy =
+                Policy::load(&policy, backend).unwrap_or_else(|e| panic!("{what}: {e}"));
+            let m = policy.manifest().clone();
+            let observation = Observation::load(&obs, &m.observation).unwrap();
+            let noise = failpatch::tensor_file::read_f32(&noise, "noise").unwrap();
+            let mut patcher =
+                small.then(|| Patcher::new(Arc::new(Reb::load(&reb).unwrap()), m.horizon).unwrap());
+            let chunk = policy
+                .infer(&observation, Noise::Given(&noise.values), patcher.as_mut())
+                .unwrap_or_else(|e| panic!("{what}: {e}"));
+            let got: Vec<f64> = chunk.actions.iter().map(|&x| x as f64).collect();
+            let e = rel_err(&got, &read(&expected, "actions").data);
+            assert!(e <= TOLERANCE, "{what}: actions relative error {e:e}");
+            let routes: Vec<f64> = chunk.routes.iter().map(|&r| r as f64).collect();
+            assert_eq!(routes, read(&expected, "routes").data, "{what}: routes");
+        }
+    }
+}
