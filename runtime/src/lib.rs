@@ -6,6 +6,7 @@
 //! without allocating.
 
 pub mod backend;
+pub mod controller;
 pub mod kernels;
 pub mod latency;
 pub mod policy;

@@ -1,0 +1,427 @@
+//! The deployment loop: 50-step chunks, execute `n_exec` (25), replan in the background.
+//!
+//! The caller ticks at its control rate and gets the next action every tick; a tick
+//! never waits on inference and does not allocate. Inference of the next chunk starts
+//! `lead` ticks before the boundary (from the latest observation pushed) on a worker
+//! thread that owns the policy and the patcher. At step `n_exec` the controller switches
+//! to the new chunk if it is ready, starting at the index that corresponds to the time
+//! elapsed since its observation; if it is late it keeps executing the current chunk
+//! (the 50-step chunk is the buffer) and counts one deadline miss; if the buffer runs
+//! out it holds the last action and says so in the tick status.
+
+use crate::policy::{Noise, Observation, Policy};
+use crate::reb::{Patcher, MAX_ROUTES};
+use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Options of a [`Controller`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ControllerOptions {
+    /// Steps executed before switching to the next chunk (0 = the manifest's `n_exec`).
+    pub n_exec: usize,
+    /// Ticks before the boundary at which the next inference starts.
+    pub lead: usize,
+    /// Average the overlapping actions of the old and new chunk after a switch
+    /// (LeRobot's async client does this); off by default.
+    pub blend: bool,
+    /// Seed of the first chunk's noise (chunk `k` uses `seed + k`).
+    pub seed: u64,
+}
+
+impl Default for ControllerOptions {
+    fn default() -> Self {
+        Self {
+            n_exec: 0,
+            lead: 5,
+            blend: false,
+            seed: 0,
+        }
+    }
+}
+
+/// What one tick returned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TickStatus {
+    /// A fresh action from the current chunk.
+    Ok,
+    /// No chunk yet (push an observation and keep ticking); the output is untouched.
+    NotReady,
+    /// The chunk ran out before the next one arrived: the last action is repeated.
+    Held,
+}
+
+/// Counters since the controller started.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct ControllerStats {
+    /// Ticks served.
+    pub ticks: u64,
+    /// Chunks switched to.
+    pub chunks: u64,
+    /// Chunks that were not ready at their `n_exec` boundary.
+    pub misses: u64,
+    /// Ticks that repeated the last action because the buffer ran out.
+    pub holds: u64,
+    /// Inferences that failed (the controller keeps executing what it has).
+    pub errors: u64,
+    /// Longest inference (prefix + N steps + patches).
+    pub worst_inference: Duration,
+    /// Denoising steps per route (0 = Null) over all chunks.
+    pub routes: [u64; MAX_ROUTES],
+    /// The routes of the last chunk's denoising steps (first `last_routes_len` valid).
+    pub last_routes: [u8; MAX_ROUTES],
+    /// Number of valid entries in `last_routes`.
+    pub last_routes_len: usize,
+}
+
+/// Why a controller could not be created or fed.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ControllerError {
+    /// An option does not fit the policy.
+    #[error("invalid controller option: {0}")]
+    InvalidOption(String),
+    /// The observation does not match the policy's manifest.
+    #[error("observation: {0}")]
+    Observation(String),
+    /// The worker thread could not be started.
+    #[error("cannot start the inference thread: {0}")]
+    Thread(String),
+}
+
+struct Request {
+    observation: Observation,
+    seed: u64,
+}
+
+struct Reply {
+    observation: Observation,
+    result: Result<(Vec<f32>, Vec<u32>), String>,
+    latency: Duration,
+}
+
+/// The replanning controller; one thread ticks it (it is `Send`, not shared).
+pub struct Controller {
+    horizon: usize,
+    robot_dims: usize,
+    n_exec: usize,
+    lead: usize,
+    blend: bool,
+    seed: u64,
+    /// The chunk being executed, `[H, robot dims]`.
+    current: Vec<f32>,
+    /// Where the next chunk is assembled before the swap.
+    scratch: Vec<f32>,
+    /// A chunk that arrived before the boundary.
+    pending: Option<Vec<f32>>,
+    has_current: bool,
+    /// Index of the next action in `current`.
+    step: usize,
+    last_action: Vec<f32>,
+    /// Ticks since the pending request was sent.
+    since_request: Option<usize>,
+    miss_counted: bool,
+    /// The newest observation, waiting to be sent.
+    latest: Option<Observation>,
+    /// Observation buffers not in use.
+    free: Vec<Observation>,
+    to_worker: Option<SyncSender<Request>>,
+    from_worker: Receiver<Reply>,
+    /// Action buffers returned to the worker for reuse.
+    recycle: SyncSender<Vec<f32>>,
+    stats: ControllerStats,
+    worker: Option<JoinHandle<()>>,
+    template: Observation,
+}
+
+impl Controller {
+    /// Starts a controller that owns `policy` (and `patcher`, when given) on a worker
+    /// thread.
+    pub fn new(
+        policy: Policy,
+        patcher: Option<Patcher>,
+        options: ControllerOptions,
+    ) -> Result<Self, ControllerError> {
+        let m = policy.manifest().clone();
+        let n_exec = if options.n_exec == 0 {
+            m.n_exec
+        } else {
+            options.n_exec
+        };
+        if n_exec == 0 || n_exec > m.horizon {
+            return Err(ControllerError::InvalidOption(format!(
+                "n_exec {n_exec} must be in 1..={}",
+                m.horizon
+            )));
+        }
+        if options.lead >= n_exec {
+            return Err(ControllerError::InvalidOption(format!(
+                "lead {} must be below n_exec {n_exec}",
+                options.lead
+            )));
+        }
+        let robot_dims = m.robot_action_dims.len();
+        let (to_worker, requests) = mpsc::sync_channel::<Request>(1);
+        let (replies, from_worker) = mpsc::sync_channel::<Reply>(1);
+        let (recycle, recycled) = mpsc::sync_channel::<Vec<f32>>(2);
+        let worker = std::thread::Builder::new()
+            .name("failpatch-inference".into())
+            .spawn(move || worker_loop(policy, patcher, requests, replies, recycled))
+            .map_err(|e| ControllerError::Thread(e.to_string()))?;
+        let template = Observation {
+            tensors: m
+                .observation
+                .iter()
+                .map(|spec| crate::policy::InputTensor {
+                    name: spec.name.clone(),
+                    shape: spec.shape.clone(),
+                    data: zeros(spec),
+                })
+                .collect(),
+        };
+        Ok(Self {
+            horizon: m.horizon,
+            robot_dims,
+            n_exec,
+            lead: options.lead,
+            blend: options.blend,
+            seed: options.seed,
+            current: vec![0.0; m.horizon * robot_dims],
+            scratch: vec![0.0; m.horizon * robot_dims],
+            pending: None,
+            has_current: false,
+            step: 0,
+            last_action: vec![0.0; robot_dims],
+            since_request: None,
+            miss_counted: false,
+            latest: None,
+            free: {
+                let mut pool = Vec::with_capacity(8);
+                pool.extend([template.clone(), template.clone(), template.clone()]);
+                pool
+            },
+            to_worker: Some(to_worker),
+            from_worker,
+            recycle,
+            stats: ControllerStats::default(),
+            worker: Some(worker),
+            template,
+        })
+    }
+
+    /// Number of values per action (the robot dims).
+    pub fn action_dim(&self) -> usize {
+        self.robot_dims
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> ControllerStats {
+        self.stats
+    }
+
+    /// An observation buffer shaped like the manifest's, to fill and push.
+    pub fn observation_template(&self) -> &Observation {
+        &self.template
+    }
+
+    /// Makes `fill` write the newest observation into a pooled buffer (no allocation
+    /// once the pool is warm); it is used for the next inference.
+    pub fn push_observation(
+        &mut self,
+        fill: impl FnOnce(&mut Observation),
+    ) -> Result<(), ControllerError> {
+        let mut buffer = self
+            .latest
+            .take()
+            .or_else(|| self.free.pop())
+            .unwrap_or_else(|| self.template.clone());
+        fill(&mut buffer);
+        for (t, tmpl) in buffer.tensors.iter().zip(&self.template.tensors) {
+            if t.name != tmpl.name
+                || t.shape != tmpl.shape
+                || t.data.dtype() != tmpl.data.dtype()
+                || t.data.len() != tmpl.data.len()
+            {
+                self.free.push(buffer);
+                return Err(ControllerError::Observation(format!(
+                    "tensor `{}` does not match the manifest",
+                    tmpl.name
+                )));
+            }
+        }
+        self.latest = Some(buffer);
+        if !self.has_current && self.since_request.is_none() {
+            self.request();
+        }
+        Ok(())
+    }
+
+    /// Sends the latest observation to the worker, if it is idle.
+    fn request(&mut self) {
+        let (Some(observation), Some(tx)) = (self.latest.take(), self.to_worker.as_ref()) else {
+            return;
+        };
+        let seed = self
+            .seed
+            .wrapping_add(self.stats.chunks + self.stats.errors);
+        match tx.try_send(Request { observation, seed }) {
+            Ok(()) => self.since_request = Some(0),
+            Err(TrySendError::Full(r)) | Err(TrySendError::Disconnected(r)) => {
+                self.latest = Some(r.observation)
+            }
+        }
+    }
+
+    /// Takes a finished chunk from the worker, if one is there.
+    fn receive(&mut self) -> Option<Vec<f32>> {
+        match self.from_worker.try_recv() {
+            Ok(reply) => {
+                self.free.push(reply.observation);
+                self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
+                let elapsed = self.since_request.take().unwrap_or(0);
+                match reply.result {
+                    Ok((actions, routes)) => {
+                        for (slot, &r) in self.stats.last_routes.iter_mut().zip(&routes) {
+                            *slot = r as u8;
+                        }
+                        self.stats.last_routes_len = routes.len().min(MAX_ROUTES);
+                        for &r in &routes {
+                            if let Some(c) = self.stats.routes.get_mut(r as usize) {
+                                *c += 1;
+                            }
+                        }
+                        // The new chunk's step 0 is the observation's time.
+                        self.since_request = Some(elapsed);
+                        Some(actions)
+                    }
+                    Err(_) => {
+                        self.stats.errors += 1;
+                        None
+                    }
+                }
+            }
+            Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => None,
+        }
+    }
+
+    /// Switches to `actions`, at the index that corresponds to the ticks elapsed since
+    /// its observation; with `blend`, overlapping rows are averaged with the old chunk.
+    fn switch(&mut self, actions: Vec<f32>) {
+        let h = self.horizon;
+        let r = self.robot_dims;
+        let elapsed = self.since_request.take().unwrap_or(0).min(h - 1);
+        self.scratch.copy_from_slice(&actions);
+        if self.blend && self.has_current {
+            let overlap = (h - self.step.min(h)).min(h - elapsed);
+            for k in 0..overlap {
+                let (new, old) = ((elapsed + k) * r, (self.step + k) * r);
+                for c in 0..r {
+                    self.scratch[new + c] = 0.5 * (self.scratch[new + c] + self.current[old + c]);
+                }
+            }
+        }
+        std::mem::swap(&mut self.current, &mut self.scratch);
+        self.step = elapsed;
+        self.has_current = true;
+        self.miss_counted = false;
+        self.stats.chunks += 1;
+        let _ = self.recycle.try_send(actions);
+    }
+
+    /// The next action: writes `robot dims` values into `action` and says where it came
+    /// from. Never blocks on inference.
+    pub fn tick(&mut self, action: &mut [f32]) -> TickStatus {
+        self.stats.ticks += 1;
+        if let Some(n) = self.since_request.as_mut() {
+            *n += 1;
+        }
+        let ready = self.receive();
+        if let Some(actions) = ready {
+            if !self.has_current || self.step >= self.n_exec {
+                self.switch(actions);
+            } else {
+                self.pending = Some(actions);
+            }
+        }
+        if self.has_current && self.step >= self.n_exec {
+            if let Some(actions) = self.pending.take() {
+                self.switch(actions);
+            } else if !self.miss_counted {
+                self.stats.misses += 1;
+                self.miss_counted = true;
+            }
+        }
+        if !self.has_current {
+            return TickStatus::NotReady;
+        }
+        // Start the next inference `lead` ticks before the boundary.
+        if self.step + self.lead >= self.n_exec
+            && self.since_request.is_none()
+            && self.pending.is_none()
+        {
+            self.request();
+        }
+        let r = self.robot_dims;
+        let n = action.len().min(r);
+        if self.step < self.horizon {
+            let row = &self.current[self.step * r..(self.step + 1) * r];
+            action[..n].copy_from_slice(&row[..n]);
+            self.last_action.copy_from_slice(row);
+            self.step += 1;
+            TickStatus::Ok
+        } else {
+            self.stats.holds += 1;
+            action[..n].copy_from_slice(&self.last_action[..n]);
+            TickStatus::Held
+        }
+    }
+}
+
+impl Drop for Controller {
+    fn drop(&mut self) {
+        self.to_worker = None;
+        if let Some(worker) = self.worker.take() {
+            let _ = worker.join();
+        }
+    }
+}
+
+fn zeros(spec: &crate::policy::InputSpec) -> crate::policy::TensorData {
+    use crate::policy::{ElemType, TensorData};
+    let n = spec.len();
+    match spec.dtype {
+        ElemType::F32 => TensorData::F32(vec![0.0; n]),
+        ElemType::F16 => TensorData::F16(vec![0; n]),
+        ElemType::I64 => TensorData::I64(vec![0; n]),
+        ElemType::I32 => TensorData::I32(vec![0; n]),
+        ElemType::Bool => TensorData::Bool(vec![true; n]),
+    }
+}
+
+fn worker_loop(
+    mut policy: Policy,
+    mut patcher: Option<Patcher>,
+    requests: Receiver<Request>,
+    replies: SyncSender<Reply>,
+    recycled: Receiver<Vec<f32>>,
+) {
+    while let Ok(Request { observation, seed }) = requests.recv() {
+        let began = Instant::now();
+        let result = policy
+            .infer(&observation, Noise::Seed(seed), patcher.as_mut())
+            .map(|chunk| {
+                let mut actions = recycled.try_recv().unwrap_or_default();
+                actions.clear();
+                actions.extend_from_slice(&chunk.actions);
+                (actions, chunk.routes)
+            })
+            .map_err(|e| e.to_string());
+        let reply = Reply {
+            observation,
+            result,
+            latency: began.elapsed(),
+        };
+        if replies.send(reply).is_err() {
+            break;
+        }
+    }
+}
