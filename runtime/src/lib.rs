@@ -7,6 +7,7 @@
 
 pub mod backend;
 pub mod controller;
+pub mod ffi;
 pub mod kernels;
 pub mod latency;
 pub mod policy;

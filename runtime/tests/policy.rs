@@ -149,6 +149,9 @@ fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut serde_json::Map<String, serd
     std::fs::write(path, serde_json::to_string_pretty(&json).unwrap()).unwrap();
 }
 
+/// An edit of policy.json's top-level object.
+type ManifestEdit = dyn Fn(&mut serde_json::Map<String, serde_json::Value>);
+
 fn load_err(dir: &Path) -> PolicyError {
     Policy::load(dir, BackendKind::Tract).expect_err("the policy must be rejected")
 }
@@ -187,11 +190,7 @@ fn malformed_policy_directories_get_typed_errors() {
             "{key}: {e}"
         );
     }
-    let cases: Vec<(
-        &str,
-        Box<dyn Fn(&mut serde_json::Map<String, serde_json::Value>)>,
-        &str,
-    )> = vec![
+    let cases: Vec<(&str, Box<ManifestEdit>, &str)> = vec![
         (
             "format",
             Box::new(|m| {

@@ -185,19 +185,19 @@ impl Dims {
         if let Some((name, _)) = named.iter().find(|(_, v)| *v == 0) {
             return bad(format!("{name} must be positive"));
         }
-        if o.width % o.heads != 0 {
+        if !o.width.is_multiple_of(o.heads) {
             return bad(format!(
                 "width {} is not a multiple of heads {}",
                 o.width, o.heads
             ));
         }
-        if o.image % o.patch != 0 {
+        if !o.image.is_multiple_of(o.patch) {
             return bad(format!(
                 "image {} is not a multiple of patch {}",
                 o.image, o.patch
             ));
         }
-        if o.time < 4 || o.time % 2 != 0 {
+        if o.time < 4 || !o.time.is_multiple_of(2) {
             return bad(format!("time {} must be even and at least 4", o.time));
         }
         let side = o.image / o.patch;
@@ -962,6 +962,13 @@ mod tests {
     use super::*;
     use tract_onnx::prelude::*;
 
+    const ALL: [TestPolicyVariant; 4] = [
+        TestPolicyVariant::Split,
+        TestPolicyVariant::OrdinaryGemm,
+        TestPolicyVariant::OrdinaryMatMul,
+        TestPolicyVariant::NoPrefix,
+    ];
+
     fn small(variant: TestPolicyVariant) -> TestPolicyOptions {
         TestPolicyOptions {
             horizon: 8,
@@ -981,14 +988,61 @@ mod tests {
         }
     }
 
-    fn load(path: &Path) -> TractResult<Arc<TypedRunnableModel>> {
+    fn prefix_len(o: &TestPolicyOptions) -> usize {
+        (o.image / o.patch).pow(2) + o.lang
+    }
+
+    fn runnable(proto: &ModelProto) -> TractResult<Arc<TypedRunnableModel>> {
         tract_onnx::onnx()
-            .model_for_path(path)?
+            .model_for_proto_model(proto)?
             .into_optimized()?
             .into_runnable()
     }
 
-    /// The observation, `x_t` and `timestep` of one seeded test call.
+    fn read_proto(path: &Path) -> TractResult<ModelProto> {
+        Ok(ModelProto::decode(std::fs::read(path)?.as_slice())?)
+    }
+
+    /// Workaround for tract 0.23.10, which types `Cast(to = INT64)` as TDim and then
+    /// cannot evaluate `CumSum` on TDim ("TDim is not a number"): cast to INT32 before
+    /// the CumSum and back to INT64 after it.
+    fn cumsum_via_i32(proto: &mut ModelProto) {
+        let Some(graph) = proto.graph.as_mut() else {
+            return;
+        };
+        let cumsums: Vec<(String, String)> = graph
+            .node
+            .iter()
+            .filter(|n| n.op_type == "CumSum")
+            .map(|n| (n.input[0].clone(), n.output[0].clone()))
+            .collect();
+        for (input, output) in cumsums {
+            for n in graph.node.iter_mut() {
+                if n.op_type == "Cast" && n.output[0] == input {
+                    n.attribute[0].i = DataType::Int32 as i64;
+                }
+                if n.op_type == "CumSum" && n.output[0] == output {
+                    n.output[0] = format!("{output}_i32");
+                }
+            }
+            let pos = graph
+                .node
+                .iter()
+                .position(|n| n.output[0] == format!("{output}_i32"));
+            let cast = NodeProto {
+                name: format!("{output}_cast"),
+                op_type: "Cast".into(),
+                input: vec![format!("{output}_i32")],
+                output: vec![output],
+                attribute: vec![attr_int("to", DataType::Int64 as i64)],
+                ..Default::default()
+            };
+            graph.node.insert(pos.map_or(0, |p| p + 1), cast);
+        }
+    }
+
+    /// The observation tensors, `x_t` and `timestep` of one seeded call (the last
+    /// language token is padding).
     fn inputs(o: &TestPolicyOptions) -> TractResult<(TVec<TValue>, TValue, TValue)> {
         let mut r = Rng::new(99);
         let image = r.normals(3 * o.image * o.image, 1.0);
@@ -1008,25 +1062,43 @@ mod tests {
         Ok((obs, x, t))
     }
 
-    /// Runs prefix (when present) then step with tract; returns the step's only output.
-    fn run_policy(dir: &Path, o: &TestPolicyOptions) -> TractResult<Tensor> {
-        let (obs, x, t) = inputs(o)?;
-        let mut step_in = if o.variant == TestPolicyVariant::NoPrefix {
-            obs
-        } else {
-            let prefix = load(&dir.join("prefix.onnx"))?.run(obs)?;
-            let tp = (o.image / o.patch).pow(2) + o.lang;
-            let kv = [1, 1, o.heads, tp, o.width / o.heads];
-            assert_eq!(prefix[0].shape(), &kv);
-            assert_eq!(prefix[1].shape(), &kv);
-            assert_eq!(prefix[2].shape(), &[1, tp]);
-            prefix
-        };
-        step_in.push(x);
-        step_in.push(t);
-        let mut out = load(&dir.join("step.onnx"))?.run(step_in)?;
+    /// Seeded stand-ins for the prefix outputs (two padded prefix tokens).
+    fn synthetic_prefix(o: &TestPolicyOptions) -> TractResult<TVec<TValue>> {
+        let tp = prefix_len(o);
+        let kv = [1, 1, o.heads, tp, o.width / o.heads];
+        let mut r = Rng::new(5);
+        let n = kv.iter().product();
+        let mask: Vec<bool> = (0..tp).map(|i| i + 2 < tp).collect();
+        Ok(tvec![
+            Tensor::from_shape(&kv, &r.normals(n, 1.0))?.into_tvalue(),
+            Tensor::from_shape(&kv, &r.normals(n, 1.0))?.into_tvalue(),
+            Tensor::from_shape(&[1, tp], &mask)?.into_tvalue(),
+        ])
+    }
+
+    fn run_step(
+        step: &ModelProto,
+        mut feed: TVec<TValue>,
+        o: &TestPolicyOptions,
+    ) -> TractResult<Vec<f32>> {
+        let (_, x, t) = inputs(o)?;
+        feed.push(x);
+        feed.push(t);
+        let out = runnable(step)?.run(feed)?;
         assert_eq!(out.len(), 1);
-        Ok(out.remove(0).into_tensor())
+        let split = matches!(
+            o.variant,
+            TestPolicyVariant::Split | TestPolicyVariant::NoPrefix
+        );
+        let width = if split { o.hidden_dim } else { o.action_dim };
+        assert_eq!(out[0].shape(), &[1, o.horizon, width], "{:?}", o.variant);
+        let values: Vec<f32> = out[0]
+            .to_plain_array_view::<f32>()?
+            .iter()
+            .copied()
+            .collect();
+        assert!(values.iter().all(|v| v.is_finite()), "{:?}", o.variant);
+        Ok(values)
     }
 
     fn max_diff(a: &[f32], b: &[f32]) -> f32 {
@@ -1037,88 +1109,147 @@ mod tests {
             .fold(0.0, f32::max)
     }
 
-    #[test]
-    fn tract_runs_every_variant_and_they_agree() -> TractResult<()> {
-        let tmp = tempfile::tempdir()?;
-        let mut outs = Vec::new();
-        for variant in [
-            TestPolicyVariant::Split,
-            TestPolicyVariant::OrdinaryGemm,
-            TestPolicyVariant::OrdinaryMatMul,
-            TestPolicyVariant::NoPrefix,
-        ] {
-            let o = small(variant);
-            let dir = tmp.path().join(format!("{variant:?}"));
-            write_test_policy(&dir, &o)?;
-            assert_eq!(
-                dir.join("prefix.onnx").exists(),
-                variant != TestPolicyVariant::NoPrefix
-            );
-            let split = matches!(
-                variant,
-                TestPolicyVariant::Split | TestPolicyVariant::NoPrefix
-            );
-            assert_eq!(dir.join("action_proj.safetensors").exists(), split);
-            let out = run_policy(&dir, &o)?;
-            let width = if split { o.hidden_dim } else { o.action_dim };
-            assert_eq!(out.shape(), &[1, o.horizon, width], "{variant:?}");
-            let values = out.as_slice::<f32>()?.to_vec();
-            assert!(values.iter().all(|v| v.is_finite()), "{variant:?}");
-            outs.push((dir, values));
-        }
-
-        // Split: v = Z W^T + b from action_proj.safetensors.
-        let o = small(TestPolicyVariant::Split);
-        let bytes = std::fs::read(outs[0].0.join("action_proj.safetensors"))?;
+    /// `Z W^T + b` with W, b read from `action_proj.safetensors`.
+    fn project(dir: &Path, o: &TestPolicyOptions, z: &[f32]) -> TractResult<Vec<f32>> {
+        let bytes = std::fs::read(dir.join("action_proj.safetensors"))?;
         let st = safetensors::SafeTensors::deserialize(&bytes)?;
         let f32s = |name: &str| -> TractResult<Vec<f32>> {
             let t = st.tensor(name)?;
             assert_eq!(t.dtype(), Dtype::F32);
-            Ok(t.data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect())
+            let le = |c: &[u8]| f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            Ok(t.data().chunks_exact(4).map(le).collect())
         };
         let (w, b) = (f32s("action_proj.weight")?, f32s("action_proj.bias")?);
         let (a, d) = (o.action_dim, o.hidden_dim);
-        let z = &outs[0].1;
-        let v: Vec<f32> = (0..o.horizon * a)
+        assert_eq!((w.len(), b.len()), (a * d, a));
+        Ok((0..o.horizon * a)
             .map(|i| {
                 let (row, col) = (i / a, i % a);
                 b[col] + (0..d).map(|j| z[row * d + j] * w[col * d + j]).sum::<f32>()
             })
-            .collect();
-        assert!(
-            max_diff(&v, &outs[1].1) < 1e-5,
-            "gemm {}",
-            max_diff(&v, &outs[1].1)
-        );
-        assert!(
-            max_diff(&v, &outs[2].1) < 1e-5,
-            "matmul {}",
-            max_diff(&v, &outs[2].1)
-        );
-        assert!(
-            max_diff(z, &outs[3].1) < 1e-5,
-            "no-prefix {}",
-            max_diff(z, &outs[3].1)
-        );
+            .collect())
+    }
 
-        // The manifest (contract 2).
-        let m: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(outs[0].0.join("policy.json"))?)?;
-        assert_eq!(m["format"], "failpatch-policy");
-        assert_eq!(m["prefix"], "prefix.onnx");
-        assert_eq!(m["action_proj"], "action_proj.safetensors");
-        assert_eq!(m["observation"]["image_0_mask"]["dtype"], "bool");
-        let q01 = m["norm"]["q01"].as_array().map(Vec::len);
-        assert_eq!(q01, Some(a));
-        let gemm: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(outs[1].0.join("policy.json"))?)?;
-        assert!(gemm.get("action_proj").is_none());
-        let nop: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(outs[3].0.join("policy.json"))?)?;
-        assert!(nop["prefix"].is_null());
+    fn manifest_of(dir: &Path) -> TractResult<serde_json::Value> {
+        Ok(serde_json::from_slice(&std::fs::read(
+            dir.join("policy.json"),
+        )?)?)
+    }
+
+    #[test]
+    fn files_and_manifests_follow_contract_2() -> TractResult<()> {
+        let tmp = tempfile::tempdir()?;
+        for variant in ALL {
+            let o = small(variant);
+            let dir = tmp.path().join(format!("{variant:?}"));
+            write_test_policy(&dir, &o)?;
+            let has_prefix = variant != TestPolicyVariant::NoPrefix;
+            let split = matches!(
+                variant,
+                TestPolicyVariant::Split | TestPolicyVariant::NoPrefix
+            );
+            assert_eq!(dir.join("prefix.onnx").exists(), has_prefix);
+            assert_eq!(dir.join("action_proj.safetensors").exists(), split);
+            let m = manifest_of(&dir)?;
+            assert_eq!(m["format"], "failpatch-policy");
+            assert_eq!(m["version"], 1);
+            assert_eq!(m["horizon"], o.horizon);
+            assert_eq!(m["step"], "step.onnx");
+            assert_eq!(m["hidden_output"], "action_hidden");
+            assert_eq!(
+                m["prefix"],
+                if has_prefix {
+                    json!("prefix.onnx")
+                } else {
+                    json!(null)
+                }
+            );
+            assert_eq!(m.get("action_proj").is_some(), split);
+            assert_eq!(m["observation"]["image_0_mask"]["dtype"], "bool");
+            assert_eq!(m["observation"]["lang_tokens"]["shape"], json!([1, o.lang]));
+            let q = |k: &str| -> Vec<f64> {
+                let v = m["norm"][k].as_array().cloned().unwrap_or_default();
+                v.iter().filter_map(serde_json::Value::as_f64).collect()
+            };
+            let (q01, q99) = (q("q01"), q("q99"));
+            assert_eq!((q01.len(), q99.len()), (o.action_dim, o.action_dim));
+            assert!(q01.iter().zip(&q99).all(|(lo, hi)| lo < hi));
+            assert_eq!(
+                m["robot_action_dims"],
+                json!((0..o.action_dim).collect::<Vec<_>>())
+            );
+            let step = read_proto(&dir.join("step.onnx"))?;
+            assert_eq!(step.ir_version, 8);
+            assert_eq!(step.opset_import[0].version, 17);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn tract_runs_the_step_graphs_and_the_variants_agree() -> TractResult<()> {
+        let tmp = tempfile::tempdir()?;
+        let mut outs = Vec::new();
+        for variant in &ALL[..3] {
+            let o = small(*variant);
+            let dir = tmp.path().join(format!("{variant:?}"));
+            write_test_policy(&dir, &o)?;
+            let step = read_proto(&dir.join("step.onnx"))?;
+            outs.push(run_step(&step, synthetic_prefix(&o)?, &o)?);
+        }
+        let o = small(TestPolicyVariant::Split);
+        let v = project(&tmp.path().join("Split"), &o, &outs[0])?;
+        assert!(
+            max_diff(&v, &outs[1]) < 1e-5,
+            "gemm {}",
+            max_diff(&v, &outs[1])
+        );
+        assert!(
+            max_diff(&v, &outs[2]) < 1e-5,
+            "matmul {}",
+            max_diff(&v, &outs[2])
+        );
+        Ok(())
+    }
+
+    /// tract 0.23.10 cannot run the prefix positions (`Cast(mask, INT64) -> CumSum`):
+    /// its ONNX Cast to INT64 yields TDim, and CumSum's eval rejects TDim. With the
+    /// INT32 rewrite of [`cumsum_via_i32`] the prefix and no-prefix graphs run and agree.
+    #[test]
+    fn tract_prefix_needs_the_cumsum_rewrite() -> TractResult<()> {
+        let tmp = tempfile::tempdir()?;
+        let o = small(TestPolicyVariant::Split);
+        let split = tmp.path().join("split");
+        write_test_policy(&split, &o)?;
+        let onp = small(TestPolicyVariant::NoPrefix);
+        let noprefix = tmp.path().join("noprefix");
+        write_test_policy(&noprefix, &onp)?;
+
+        let mut prefix = read_proto(&split.join("prefix.onnx"))?;
+        let (obs, _, _) = inputs(&o)?;
+        match runnable(&prefix)?.run(obs.clone()) {
+            Ok(_) => panic!("tract now runs CumSum over Cast(INT64): drop cumsum_via_i32"),
+            Err(e) => assert!(format!("{e:?}").contains("TDim is not a number"), "{e:?}"),
+        }
+        cumsum_via_i32(&mut prefix);
+        let pre = runnable(&prefix)?.run(obs.clone())?;
+        let tp = prefix_len(&o);
+        let kv = [1, 1, o.heads, tp, o.width / o.heads];
+        assert_eq!(
+            (pre[0].shape(), pre[1].shape(), pre[2].shape()),
+            (&kv[..], &kv[..], &[1, tp][..])
+        );
+        let mask: Vec<bool> = pre[2]
+            .to_plain_array_view::<bool>()?
+            .iter()
+            .copied()
+            .collect();
+        assert_eq!(mask.iter().filter(|m| !**m).count(), 1);
+
+        let z = run_step(&read_proto(&split.join("step.onnx"))?, pre, &o)?;
+        let mut step = read_proto(&noprefix.join("step.onnx"))?;
+        cumsum_via_i32(&mut step);
+        let z2 = run_step(&step, obs, &onp)?;
+        assert!(max_diff(&z, &z2) < 1e-5, "no-prefix {}", max_diff(&z, &z2));
         Ok(())
     }
 
@@ -1126,34 +1257,42 @@ mod tests {
     fn same_seed_same_files_and_bad_options_rejected() -> TractResult<()> {
         let tmp = tempfile::tempdir()?;
         let o = small(TestPolicyVariant::OrdinaryGemm);
-        write_test_policy(&tmp.path().join("a"), &o)?;
-        write_test_policy(&tmp.path().join("b"), &o)?;
+        let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+        write_test_policy(&a, &o)?;
+        write_test_policy(&b, &o)?;
         for f in ["step.onnx", "prefix.onnx", "policy.json"] {
-            assert_eq!(
-                std::fs::read(tmp.path().join("a").join(f))?,
-                std::fs::read(tmp.path().join("b").join(f))?
-            );
+            assert_eq!(std::fs::read(a.join(f))?, std::fs::read(b.join(f))?, "{f}");
         }
+        let other = TestPolicyOptions {
+            seed: 8,
+            ..o.clone()
+        };
+        write_test_policy(&b, &other)?;
+        assert_ne!(
+            std::fs::read(a.join("step.onnx"))?,
+            std::fs::read(b.join("step.onnx"))?
+        );
+        let base = small(TestPolicyVariant::Split);
         let bad = [
             TestPolicyOptions {
                 heads: 3,
-                ..small(TestPolicyVariant::Split)
+                ..base.clone()
             },
             TestPolicyOptions {
                 patch: 5,
-                ..small(TestPolicyVariant::Split)
+                ..base.clone()
             },
             TestPolicyOptions {
                 time: 2,
-                ..small(TestPolicyVariant::Split)
+                ..base.clone()
             },
             TestPolicyOptions {
                 vocab: 0,
-                ..small(TestPolicyVariant::Split)
+                ..base.clone()
             },
             TestPolicyOptions {
                 hidden_dim: usize::MAX,
-                ..small(TestPolicyVariant::Split)
+                ..base.clone()
             },
         ];
         for o in bad {
@@ -1163,28 +1302,7 @@ mod tests {
                 "{o:?}"
             );
         }
-        Ok(())
-    }
-
-    /// Scratch: writes the four default variants to $FAILPATCH_TEST_POLICY_OUT.
-    #[test]
-    #[ignore]
-    fn scratch_write_defaults() -> TractResult<()> {
-        let Ok(out) = std::env::var("FAILPATCH_TEST_POLICY_OUT") else {
-            return Ok(());
-        };
-        for variant in [
-            TestPolicyVariant::Split,
-            TestPolicyVariant::OrdinaryGemm,
-            TestPolicyVariant::OrdinaryMatMul,
-            TestPolicyVariant::NoPrefix,
-        ] {
-            let o = TestPolicyOptions {
-                variant,
-                ..Default::default()
-            };
-            write_test_policy(&Path::new(&out).join(format!("{variant:?}")), &o)?;
-        }
+        assert!(!tmp.path().join("bad").exists());
         Ok(())
     }
 }

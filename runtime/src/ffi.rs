@@ -1,0 +1,928 @@
+//! The C ABI (contract 4, `include/failpatch.h`): every `extern "C"` item of
+//! libfailpatch, and nothing else. This module only translates: it checks pointers and
+//! sizes, calls the Rust API, maps errors to stable status codes, stores the message for
+//! `fp_last_error()`, and catches every panic at the boundary.
+//!
+//! Conventions (rustls-ffi, ONNX Runtime): opaque handles with `_load`/`_new` and
+//! `_free` (`_free(NULL)` is a no-op); every fallible function returns `fp_status` and
+//! writes its outputs only on success. Thread safety: `fp_reb` is immutable and may be
+//! shared between threads; `fp_patcher`, `fp_policy` and `fp_controller` hold scratch
+//! buffers and belong to one thread at a time.
+#![allow(non_camel_case_types)]
+#![allow(clippy::missing_safety_doc)]
+
+use crate::backend::BackendKind;
+use crate::controller::{Controller, ControllerOptions, TickStatus};
+use crate::policy::{ElemType, InputTensor, Noise, Observation, Policy, PolicyError, TensorData};
+use crate::reb::{LoadError, PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
+use std::cell::RefCell;
+use std::ffi::{c_char, CStr, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+
+/// Result of every fallible call. Values are stable: they never change meaning, and
+/// retired values stay reserved.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum fp_status {
+    /// Success.
+    FP_STATUS_OK = 0,
+    /// A required pointer argument was NULL.
+    FP_STATUS_NULL_POINTER = 1,
+    /// An argument is out of range or inconsistent (sizes, options, UTF-8).
+    FP_STATUS_INVALID_ARGUMENT = 2,
+    /// A file could not be read.
+    FP_STATUS_IO = 3,
+    /// A file is malformed (safetensors, ONNX, policy.json, metadata, dtypes).
+    FP_STATUS_INVALID_FORMAT = 4,
+    /// Shapes disagree (a tensor, a buffer length, a width).
+    FP_STATUS_SHAPE_MISMATCH = 5,
+    /// NaN or Inf in weights or inputs.
+    FP_STATUS_NON_FINITE = 6,
+    /// The policy backend failed while loading or running a graph.
+    FP_STATUS_BACKEND = 7,
+    /// A deadline passed (shared-memory client); outputs are untouched.
+    FP_STATUS_TIMEOUT = 8,
+    /// A panic was caught at the boundary (a bug in failpatch).
+    FP_STATUS_PANIC = 9,
+    /// A required component is unavailable (e.g. the ONNX Runtime library).
+    FP_STATUS_UNAVAILABLE = 10,
+}
+
+/// Dimensions of a REB.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct fp_reb_dims {
+    /// d: action hidden width.
+    pub hidden_dim: usize,
+    /// d_e: expert bottleneck width.
+    pub expert_dim: usize,
+    /// K: number of experts (routes 0..=K, 0 is Null).
+    pub num_experts: usize,
+    /// A: width of the REB's action_proj; 0 when it has none.
+    pub action_dim: usize,
+}
+
+/// What one patch did.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct fp_patch_info {
+    /// The route applied: 0 = Null, r >= 1 = expert r.
+    pub route: u32,
+    /// Valid entries in `probs` (K + 1).
+    pub num_routes: u32,
+    /// Router probabilities p_0..p_K.
+    pub probs: [f32; 16],
+}
+
+/// Element type of an input tensor.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum fp_dtype {
+    /// float.
+    FP_DTYPE_F32 = 0,
+    /// IEEE half (bits in uint16_t).
+    FP_DTYPE_F16 = 1,
+    /// int64_t.
+    FP_DTYPE_I64 = 2,
+    /// int32_t.
+    FP_DTYPE_I32 = 3,
+    /// bool / uint8_t (0 or 1).
+    FP_DTYPE_BOOL = 4,
+}
+
+/// A borrowed input tensor (the caller owns the buffers).
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct fp_tensor {
+    /// Input name, NUL-terminated (as in the policy's manifest).
+    pub name: *const c_char,
+    /// Element type.
+    pub dtype: fp_dtype,
+    /// Dimensions (`rank` values).
+    pub shape: *const i64,
+    /// Number of dimensions.
+    pub rank: usize,
+    /// Row-major data.
+    pub data: *const std::ffi::c_void,
+    /// Size of `data` in bytes.
+    pub byte_len: usize,
+}
+
+/// Engine for the policy graphs.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum fp_backend {
+    /// tract (pure Rust, the default).
+    FP_BACKEND_TRACT = 0,
+    /// ONNX Runtime (library from ORT_DYLIB_PATH or a venv's onnxruntime wheel).
+    FP_BACKEND_ORT = 1,
+}
+
+/// Options of `fp_policy_load`; start from `fp_policy_options_default()`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct fp_policy_options {
+    /// The engine.
+    pub backend: fp_backend,
+}
+
+/// Dimensions of a policy.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct fp_policy_dims {
+    /// H: steps per chunk.
+    pub horizon: usize,
+    /// A: model action width.
+    pub action_dim: usize,
+    /// d: action hidden width.
+    pub hidden_dim: usize,
+    /// N: denoising steps.
+    pub num_steps: usize,
+    /// Steps executed before replanning.
+    pub n_exec: usize,
+    /// Values per robot action (len(robot_action_dims)).
+    pub robot_dims: usize,
+    /// Number of observation inputs.
+    pub num_inputs: usize,
+}
+
+/// Options of `fp_controller_new`; start from `fp_controller_options_default()`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct fp_controller_options {
+    /// Steps executed per chunk (0 = the manifest's n_exec, 25 for pi0.5).
+    pub n_exec: usize,
+    /// Ticks before the boundary at which the next inference starts.
+    pub lead: usize,
+    /// Average overlapping actions at chunk boundaries (0 = off, the default).
+    pub blend: bool,
+    /// Seed of the noise (chunk k uses seed + k).
+    pub seed: u64,
+    /// The engine.
+    pub backend: fp_backend,
+}
+
+/// Where a tick's action came from.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum fp_tick_status {
+    /// A fresh action of the current chunk.
+    FP_TICK_OK = 0,
+    /// No chunk yet: push an observation and keep ticking; the output is untouched.
+    FP_TICK_NOT_READY = 1,
+    /// The chunk ran out before the next arrived: the last action is repeated.
+    FP_TICK_HELD = 2,
+}
+
+/// Controller counters.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct fp_controller_stats {
+    /// Ticks served.
+    pub ticks: u64,
+    /// Chunks switched to.
+    pub chunks: u64,
+    /// Chunks not ready at their boundary.
+    pub misses: u64,
+    /// Ticks that held the last action.
+    pub holds: u64,
+    /// Failed inferences.
+    pub errors: u64,
+    /// Longest inference in nanoseconds.
+    pub worst_inference_ns: u64,
+    /// Denoising steps per route (0 = Null).
+    pub routes: [u64; 16],
+    /// Routes of the last chunk's denoising steps.
+    pub last_routes: [u8; 16],
+    /// Valid entries in `last_routes`.
+    pub last_routes_len: usize,
+}
+
+/// A loaded REB (immutable; thread-safe).
+pub struct fp_reb {
+    reb: Arc<Reb>,
+}
+
+/// A patcher with scratch for `max_rows` rows (one thread at a time).
+pub struct fp_patcher {
+    patcher: Patcher,
+}
+
+/// A loaded frozen policy with its backend (one thread at a time).
+pub struct fp_policy {
+    policy: Policy,
+}
+
+/// A replanning controller (one thread ticks it).
+pub struct fp_controller {
+    controller: Controller,
+}
+
+thread_local! {
+    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+}
+
+fn set_error(message: impl std::fmt::Display) {
+    let text = message.to_string().replace('\0', " ");
+    let c = CString::new(text).unwrap_or_default();
+    LAST_ERROR.with(|e| *e.borrow_mut() = c);
+}
+
+fn fail(status: fp_status, message: impl std::fmt::Display) -> fp_status {
+    set_error(message);
+    status
+}
+
+/// Runs an FFI body, turning a panic into `FP_STATUS_PANIC`.
+macro_rules! ffi {
+    ($body:block) => {
+        match catch_unwind(AssertUnwindSafe(|| -> fp_status { $body })) {
+            Ok(status) => status,
+            Err(_) => fail(
+                fp_status::FP_STATUS_PANIC,
+                "a panic was caught inside failpatch (a bug: please report it)",
+            ),
+        }
+    };
+}
+
+/// Dereferences a required pointer or returns `FP_STATUS_NULL_POINTER`.
+macro_rules! need {
+    ($ptr:expr, $name:literal) => {
+        match unsafe { $ptr.as_ref() } {
+            Some(v) => v,
+            None => {
+                return fail(
+                    fp_status::FP_STATUS_NULL_POINTER,
+                    concat!("`", $name, "` is NULL"),
+                )
+            }
+        }
+    };
+}
+
+macro_rules! need_mut {
+    ($ptr:expr, $name:literal) => {
+        match unsafe { $ptr.as_mut() } {
+            Some(v) => v,
+            None => {
+                return fail(
+                    fp_status::FP_STATUS_NULL_POINTER,
+                    concat!("`", $name, "` is NULL"),
+                )
+            }
+        }
+    };
+}
+
+fn c_str<'a>(ptr: *const c_char, name: &str) -> Result<&'a str, fp_status> {
+    if ptr.is_null() {
+        return Err(fail(
+            fp_status::FP_STATUS_NULL_POINTER,
+            format!("`{name}` is NULL"),
+        ));
+    }
+    // SAFETY: the caller passes a NUL-terminated string (checked non-NULL above).
+    unsafe { CStr::from_ptr(ptr) }.to_str().map_err(|_| {
+        fail(
+            fp_status::FP_STATUS_INVALID_ARGUMENT,
+            format!("`{name}` is not UTF-8"),
+        )
+    })
+}
+
+fn load_status(e: &LoadError) -> fp_status {
+    match e {
+        LoadError::Io { .. } => fp_status::FP_STATUS_IO,
+        LoadError::NonFinite { .. } => fp_status::FP_STATUS_NON_FINITE,
+        LoadError::WrongShape { .. } | LoadError::ExpertCount { .. } => {
+            fp_status::FP_STATUS_SHAPE_MISMATCH
+        }
+        _ => fp_status::FP_STATUS_INVALID_FORMAT,
+    }
+}
+
+fn patch_status(e: &PatchError) -> fp_status {
+    match e {
+        PatchError::NonFiniteHidden { .. } | PatchError::HiddenOverflow => {
+            fp_status::FP_STATUS_NON_FINITE
+        }
+        PatchError::NoActionProjection | PatchError::RowsOutOfRange { .. } => {
+            fp_status::FP_STATUS_INVALID_ARGUMENT
+        }
+        _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
+    }
+}
+
+fn policy_status(e: &PolicyError) -> fp_status {
+    use crate::backend::BackendError;
+    use crate::policy::graph::GraphError;
+    use crate::policy::{ManifestError, ObservationError};
+    match e {
+        PolicyError::Manifest(ManifestError::Io { .. })
+        | PolicyError::Graph(GraphError::Io { .. }) => fp_status::FP_STATUS_IO,
+        PolicyError::Manifest(_)
+        | PolicyError::Graph(_)
+        | PolicyError::ActionProj { .. }
+        | PolicyError::UnfedInput { .. } => fp_status::FP_STATUS_INVALID_FORMAT,
+        PolicyError::Backend(BackendError::Unavailable { .. }) => fp_status::FP_STATUS_UNAVAILABLE,
+        PolicyError::Backend(_) => fp_status::FP_STATUS_BACKEND,
+        PolicyError::Observation(ObservationError::NonFinite { .. }) => {
+            fp_status::FP_STATUS_NON_FINITE
+        }
+        PolicyError::Noise {
+            non_finite: true, ..
+        } => fp_status::FP_STATUS_NON_FINITE,
+        PolicyError::Patch { source, .. } => patch_status(source),
+        _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
+    }
+}
+
+/// The library version, e.g. "0.1.0" (static storage).
+#[no_mangle]
+pub extern "C" fn fp_version() -> *const c_char {
+    static VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "\0");
+    VERSION.as_ptr().cast()
+}
+
+/// The message of the last failed call on this thread (NUL-terminated, valid until the
+/// next failing call on this thread; "" when none failed).
+#[no_mangle]
+pub extern "C" fn fp_last_error() -> *const c_char {
+    LAST_ERROR.with(|e| e.borrow().as_ptr())
+}
+
+/// Loads a REB (safetensors, contract 1). Thread-safe result; free with `fp_reb_free`.
+#[no_mangle]
+pub unsafe extern "C" fn fp_reb_load(path: *const c_char, out: *mut *mut fp_reb) -> fp_status {
+    ffi!({
+        let out = need_mut!(out, "out");
+        let path = match c_str(path, "path") {
+            Ok(p) => p,
+            Err(s) => return s,
+        };
+        match Reb::load(path) {
+            Ok(reb) => {
+                *out = Box::into_raw(Box::new(fp_reb { reb: Arc::new(reb) }));
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => fail(load_status(&e), e),
+        }
+    })
+}
+
+/// Frees a REB (NULL is a no-op). Patchers created from it keep their own reference.
+#[no_mangle]
+pub unsafe extern "C" fn fp_reb_free(reb: *mut fp_reb) {
+    if !reb.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(reb) })));
+    }
+}
+
+/// The REB's dimensions.
+#[no_mangle]
+pub unsafe extern "C" fn fp_reb_dims(reb: *const fp_reb, out: *mut fp_reb_dims) -> fp_status {
+    ffi!({
+        let reb = need!(reb, "reb");
+        let out = need_mut!(out, "out");
+        let d = reb.reb.dims();
+        *out = fp_reb_dims {
+            hidden_dim: d.hidden_dim,
+            expert_dim: d.expert_dim,
+            num_experts: d.num_experts,
+            action_dim: d.action_dim,
+        };
+        fp_status::FP_STATUS_OK
+    })
+}
+
+/// A patcher with scratch for up to `max_rows` rows. One thread at a time.
+#[no_mangle]
+pub unsafe extern "C" fn fp_patcher_new(
+    reb: *const fp_reb,
+    max_rows: usize,
+    out: *mut *mut fp_patcher,
+) -> fp_status {
+    ffi!({
+        let reb = need!(reb, "reb");
+        let out = need_mut!(out, "out");
+        match Patcher::new(reb.reb.clone(), max_rows) {
+            Ok(patcher) => {
+                *out = Box::into_raw(Box::new(fp_patcher { patcher }));
+                fp_status::FP_STATUS_OK
+            }
+            Err(e @ PatcherError::ZeroRows) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
+            Err(e) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
+        }
+    })
+}
+
+/// Frees a patcher (NULL is a no-op).
+#[no_mangle]
+pub unsafe extern "C" fn fp_patcher_free(patcher: *mut fp_patcher) {
+    if !patcher.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(patcher) })));
+    }
+}
+
+/// Patches `rows` x `dim` hidden states (row-major). Writes `v` (`rows * A` floats) to
+/// `action_out` and `Z'` (`rows * dim`) to `hidden_out` when they are not NULL (pass
+/// NULL/0 to skip), and the route to `info_out` (may be NULL). Allocation-free; on any
+/// error nothing is written.
+#[no_mangle]
+pub unsafe extern "C" fn fp_patcher_patch(
+    patcher: *mut fp_patcher,
+    hidden: *const f32,
+    rows: usize,
+    dim: usize,
+    action_out: *mut f32,
+    action_len: usize,
+    hidden_out: *mut f32,
+    hidden_len: usize,
+    info_out: *mut fp_patch_info,
+) -> fp_status {
+    ffi!({
+        let p = need_mut!(patcher, "patcher");
+        if hidden.is_null() {
+            return fail(fp_status::FP_STATUS_NULL_POINTER, "`hidden` is NULL");
+        }
+        let Some(n) = rows.checked_mul(dim) else {
+            return fail(
+                fp_status::FP_STATUS_INVALID_ARGUMENT,
+                "rows * dim overflows",
+            );
+        };
+        if rows > p.patcher.options().max_rows || dim != p.patcher.reb().dims().hidden_dim {
+            let e = if dim != p.patcher.reb().dims().hidden_dim {
+                PatchError::WidthMismatch {
+                    expected: p.patcher.reb().dims().hidden_dim,
+                    found: dim,
+                }
+            } else {
+                PatchError::RowsOutOfRange {
+                    rows,
+                    max_rows: p.patcher.options().max_rows,
+                }
+            };
+            return fail(patch_status(&e), e);
+        }
+        // SAFETY: the caller guarantees `hidden` holds rows * dim floats and the outputs
+        // hold their stated lengths.
+        let hidden = unsafe { std::slice::from_raw_parts(hidden, n) };
+        let action = if action_out.is_null() {
+            None
+        } else {
+            Some(unsafe { std::slice::from_raw_parts_mut(action_out, action_len) })
+        };
+        let patched = if hidden_out.is_null() {
+            None
+        } else {
+            Some(unsafe { std::slice::from_raw_parts_mut(hidden_out, hidden_len) })
+        };
+        match p.patcher.patch(hidden, rows, dim, action, patched) {
+            Ok(info) => {
+                if let Some(out) = unsafe { info_out.as_mut() } {
+                    *out = fp_patch_info {
+                        route: info.route,
+                        num_routes: info.num_routes,
+                        probs: info.probs,
+                    };
+                }
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => fail(patch_status(&e), e),
+        }
+    })
+}
+
+/// Default policy options (tract backend).
+#[no_mangle]
+pub extern "C" fn fp_policy_options_default() -> fp_policy_options {
+    fp_policy_options {
+        backend: fp_backend::FP_BACKEND_TRACT,
+    }
+}
+
+fn kind(backend: fp_backend) -> BackendKind {
+    match backend {
+        fp_backend::FP_BACKEND_TRACT => BackendKind::Tract,
+        fp_backend::FP_BACKEND_ORT => BackendKind::Ort,
+    }
+}
+
+/// Loads a policy directory (contract 2). `options` may be NULL for the defaults.
+#[no_mangle]
+pub unsafe extern "C" fn fp_policy_load(
+    dir: *const c_char,
+    options: *const fp_policy_options,
+    out: *mut *mut fp_policy,
+) -> fp_status {
+    ffi!({
+        let out = need_mut!(out, "out");
+        let dir = match c_str(dir, "dir") {
+            Ok(d) => d,
+            Err(s) => return s,
+        };
+        let options = unsafe { options.as_ref() }
+            .copied()
+            .unwrap_or_else(|| fp_policy_options_default());
+        match Policy::load(std::path::Path::new(dir), kind(options.backend)) {
+            Ok(policy) => {
+                *out = Box::into_raw(Box::new(fp_policy { policy }));
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => fail(policy_status(&e), e),
+        }
+    })
+}
+
+/// Frees a policy (NULL is a no-op).
+#[no_mangle]
+pub unsafe extern "C" fn fp_policy_free(policy: *mut fp_policy) {
+    if !policy.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(policy) })));
+    }
+}
+
+/// The policy's dimensions.
+#[no_mangle]
+pub unsafe extern "C" fn fp_policy_dims(
+    policy: *const fp_policy,
+    out: *mut fp_policy_dims,
+) -> fp_status {
+    ffi!({
+        let p = need!(policy, "policy");
+        let out = need_mut!(out, "out");
+        let m = p.policy.manifest();
+        *out = fp_policy_dims {
+            horizon: m.horizon,
+            action_dim: m.action_dim,
+            hidden_dim: m.hidden_dim,
+            num_steps: m.num_steps,
+            n_exec: m.n_exec,
+            robot_dims: m.robot_action_dims.len(),
+            num_inputs: m.observation.len(),
+        };
+        fp_status::FP_STATUS_OK
+    })
+}
+
+/// Copies C tensors into an observation shaped like `template` (same names, shapes and
+/// dtypes, in any order); every manifest input must be given exactly once.
+unsafe fn read_inputs(
+    inputs: *const fp_tensor,
+    count: usize,
+    target: &mut Observation,
+) -> Result<(), fp_status> {
+    if inputs.is_null() && count > 0 {
+        return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`inputs` is NULL"));
+    }
+    let given = if count == 0 {
+        &[][..]
+    } else {
+        unsafe { std::slice::from_raw_parts(inputs, count) }
+    };
+    for t in &mut target.tensors {
+        let mut found = None;
+        for g in given {
+            if c_str(g.name, "inputs[].name")? == t.name {
+                found = Some(g);
+            }
+        }
+        let g = found.ok_or_else(|| {
+            fail(
+                fp_status::FP_STATUS_INVALID_ARGUMENT,
+                format!("input `{}` is missing", t.name),
+            )
+        })?;
+        let mismatch = |what: String| {
+            fail(
+                fp_status::FP_STATUS_SHAPE_MISMATCH,
+                format!("input `{}`: {what}", t.name),
+            )
+        };
+        if g.rank != t.shape.len() || (g.rank > 0 && g.shape.is_null()) {
+            return Err(mismatch(format!(
+                "rank {} given, the manifest says {:?}",
+                g.rank, t.shape
+            )));
+        }
+        let shape = if g.rank == 0 {
+            &[][..]
+        } else {
+            unsafe { std::slice::from_raw_parts(g.shape, g.rank) }
+        };
+        if shape
+            .iter()
+            .zip(&t.shape)
+            .any(|(&a, &b)| a < 0 || a as usize != b)
+        {
+            return Err(mismatch(format!(
+                "shape {shape:?} given, the manifest says {:?}",
+                t.shape
+            )));
+        }
+        let expected = match (&t.data, g.dtype) {
+            (TensorData::F32(_), fp_dtype::FP_DTYPE_F32) => ElemType::F32,
+            (TensorData::F16(_), fp_dtype::FP_DTYPE_F16) => ElemType::F16,
+            (TensorData::I64(_), fp_dtype::FP_DTYPE_I64) => ElemType::I64,
+            (TensorData::I32(_), fp_dtype::FP_DTYPE_I32) => ElemType::I32,
+            (TensorData::Bool(_), fp_dtype::FP_DTYPE_BOOL) => ElemType::Bool,
+            _ => {
+                return Err(mismatch(format!(
+                    "dtype {:?} given, the manifest says {}",
+                    g.dtype,
+                    t.data.dtype().name()
+                )))
+            }
+        };
+        let n = t.data.len();
+        let size = match expected {
+            ElemType::F32 | ElemType::I32 => 4,
+            ElemType::F16 => 2,
+            ElemType::I64 => 8,
+            ElemType::Bool => 1,
+        };
+        if g.byte_len != n * size || (n > 0 && g.data.is_null()) {
+            return Err(mismatch(format!(
+                "{} bytes given, expected {}",
+                g.byte_len,
+                n * size
+            )));
+        }
+        if n == 0 {
+            continue;
+        }
+        // SAFETY: `data` holds `byte_len` bytes (checked against the manifest's size).
+        unsafe {
+            match &mut t.data {
+                TensorData::F32(v) => {
+                    v.copy_from_slice(std::slice::from_raw_parts(g.data.cast(), n))
+                }
+                TensorData::F16(v) => {
+                    v.copy_from_slice(std::slice::from_raw_parts(g.data.cast(), n))
+                }
+                TensorData::I64(v) => {
+                    v.copy_from_slice(std::slice::from_raw_parts(g.data.cast(), n))
+                }
+                TensorData::I32(v) => {
+                    v.copy_from_slice(std::slice::from_raw_parts(g.data.cast(), n))
+                }
+                TensorData::Bool(v) => {
+                    let bytes: &[u8] = std::slice::from_raw_parts(g.data.cast(), n);
+                    v.iter_mut().zip(bytes).for_each(|(b, &x)| *b = x != 0);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn template(policy: &Policy) -> Observation {
+    Observation {
+        tensors: policy
+            .manifest()
+            .observation
+            .iter()
+            .map(|s| InputTensor {
+                name: s.name.clone(),
+                shape: s.shape.clone(),
+                data: match s.dtype {
+                    ElemType::F32 => TensorData::F32(vec![0.0; s.len()]),
+                    ElemType::F16 => TensorData::F16(vec![0; s.len()]),
+                    ElemType::I64 => TensorData::I64(vec![0; s.len()]),
+                    ElemType::I32 => TensorData::I32(vec![0; s.len()]),
+                    ElemType::Bool => TensorData::Bool(vec![false; s.len()]),
+                },
+            })
+            .collect(),
+    }
+}
+
+/// Produces one chunk. `noise` (`H * A` floats) may be NULL to draw N(0, I) from `seed`.
+/// `patcher` may be NULL to run the base policy. Writes `H * robot_dims` actions to
+/// `actions_out` and, when `routes_out` is not NULL, `N` routes.
+#[no_mangle]
+pub unsafe extern "C" fn fp_policy_infer(
+    policy: *mut fp_policy,
+    inputs: *const fp_tensor,
+    num_inputs: usize,
+    noise: *const f32,
+    noise_len: usize,
+    seed: u64,
+    patcher: *mut fp_patcher,
+    actions_out: *mut f32,
+    actions_len: usize,
+    routes_out: *mut u32,
+    routes_len: usize,
+) -> fp_status {
+    ffi!({
+        let p = need_mut!(policy, "policy");
+        if actions_out.is_null() {
+            return fail(fp_status::FP_STATUS_NULL_POINTER, "`actions_out` is NULL");
+        }
+        let m = p.policy.manifest();
+        let (want_actions, steps) = (m.horizon * m.robot_action_dims.len(), m.num_steps);
+        if actions_len != want_actions {
+            return fail(
+                fp_status::FP_STATUS_SHAPE_MISMATCH,
+                format!("actions_len is {actions_len}, expected H * robot_dims = {want_actions}"),
+            );
+        }
+        if !routes_out.is_null() && routes_len != steps {
+            return fail(
+                fp_status::FP_STATUS_SHAPE_MISMATCH,
+                format!("routes_len is {routes_len}, expected N = {steps}"),
+            );
+        }
+        let mut observation = template(&p.policy);
+        if let Err(s) = unsafe { read_inputs(inputs, num_inputs, &mut observation) } {
+            return s;
+        }
+        let noise = if noise.is_null() {
+            Noise::Seed(seed)
+        } else {
+            Noise::Given(unsafe { std::slice::from_raw_parts(noise, noise_len) })
+        };
+        let patcher = unsafe { patcher.as_mut() }.map(|p| &mut p.patcher);
+        match p.policy.infer(&observation, noise, patcher) {
+            Ok(chunk) => {
+                unsafe { std::slice::from_raw_parts_mut(actions_out, actions_len) }
+                    .copy_from_slice(&chunk.actions);
+                if !routes_out.is_null() {
+                    let routes = unsafe { std::slice::from_raw_parts_mut(routes_out, routes_len) };
+                    routes.copy_from_slice(&chunk.routes);
+                }
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => fail(policy_status(&e), e),
+        }
+    })
+}
+
+/// Default controller options: the manifest's n_exec, lead 5 ticks, no blending, seed 0,
+/// tract.
+#[no_mangle]
+pub extern "C" fn fp_controller_options_default() -> fp_controller_options {
+    let d = ControllerOptions::default();
+    fp_controller_options {
+        n_exec: d.n_exec,
+        lead: d.lead,
+        blend: d.blend,
+        seed: d.seed,
+        backend: fp_backend::FP_BACKEND_TRACT,
+    }
+}
+
+/// Starts a controller on the policy in `policy_dir`, patched by `reb` (may be NULL for
+/// the base policy). `options` may be NULL for the defaults. The controller runs
+/// inference on its own thread; one thread ticks it.
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_new(
+    policy_dir: *const c_char,
+    reb: *const fp_reb,
+    options: *const fp_controller_options,
+    out: *mut *mut fp_controller,
+) -> fp_status {
+    ffi!({
+        let out = need_mut!(out, "out");
+        let dir = match c_str(policy_dir, "policy_dir") {
+            Ok(d) => d,
+            Err(s) => return s,
+        };
+        let o = unsafe { options.as_ref() }
+            .copied()
+            .unwrap_or_else(|| fp_controller_options_default());
+        let policy = match Policy::load(std::path::Path::new(dir), kind(o.backend)) {
+            Ok(p) => p,
+            Err(e) => return fail(policy_status(&e), e),
+        };
+        let patcher = match unsafe { reb.as_ref() } {
+            Some(r) => match Patcher::new(r.reb.clone(), policy.manifest().horizon) {
+                Ok(p) => Some(p),
+                Err(e) => return fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
+            },
+            None => None,
+        };
+        if let Some(p) = &patcher {
+            if p.reb().dims().hidden_dim != policy.manifest().hidden_dim {
+                let e = PolicyError::RebMismatch {
+                    reb: p.reb().dims().hidden_dim,
+                    policy: policy.manifest().hidden_dim,
+                };
+                return fail(fp_status::FP_STATUS_SHAPE_MISMATCH, e);
+            }
+        }
+        let options = ControllerOptions {
+            n_exec: o.n_exec,
+            lead: o.lead,
+            blend: o.blend,
+            seed: o.seed,
+        };
+        match Controller::new(policy, patcher, options) {
+            Ok(controller) => {
+                *out = Box::into_raw(Box::new(fp_controller { controller }));
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
+        }
+    })
+}
+
+/// Stops the inference thread and frees the controller (NULL is a no-op).
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_free(controller: *mut fp_controller) {
+    if !controller.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| {
+            drop(unsafe { Box::from_raw(controller) })
+        }));
+    }
+}
+
+/// Pushes the latest observation (copied; used by the next inference).
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_push_observation(
+    controller: *mut fp_controller,
+    inputs: *const fp_tensor,
+    num_inputs: usize,
+) -> fp_status {
+    ffi!({
+        let c = need_mut!(controller, "controller");
+        let mut status = fp_status::FP_STATUS_OK;
+        let result = c.controller.push_observation(|obs| {
+            if let Err(s) = unsafe { read_inputs(inputs, num_inputs, obs) } {
+                status = s;
+            }
+        });
+        if status != fp_status::FP_STATUS_OK {
+            return status;
+        }
+        match result {
+            Ok(()) => fp_status::FP_STATUS_OK,
+            Err(e) => fail(fp_status::FP_STATUS_SHAPE_MISMATCH, e),
+        }
+    })
+}
+
+/// The next action (`robot_dims` floats into `action_out`); never blocks on inference.
+/// `status_out` says whether the action is fresh, held, or not ready (then
+/// `action_out` is untouched).
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_tick(
+    controller: *mut fp_controller,
+    action_out: *mut f32,
+    action_len: usize,
+    status_out: *mut fp_tick_status,
+) -> fp_status {
+    ffi!({
+        let c = need_mut!(controller, "controller");
+        let status_out = need_mut!(status_out, "status_out");
+        if action_out.is_null() {
+            return fail(fp_status::FP_STATUS_NULL_POINTER, "`action_out` is NULL");
+        }
+        if action_len != c.controller.action_dim() {
+            return fail(
+                fp_status::FP_STATUS_SHAPE_MISMATCH,
+                format!(
+                    "action_len is {action_len}, expected robot_dims = {}",
+                    c.controller.action_dim()
+                ),
+            );
+        }
+        let action = unsafe { std::slice::from_raw_parts_mut(action_out, action_len) };
+        *status_out = match c.controller.tick(action) {
+            TickStatus::Ok => fp_tick_status::FP_TICK_OK,
+            TickStatus::NotReady => fp_tick_status::FP_TICK_NOT_READY,
+            TickStatus::Held => fp_tick_status::FP_TICK_HELD,
+        };
+        fp_status::FP_STATUS_OK
+    })
+}
+
+/// The controller's counters.
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_stats(
+    controller: *const fp_controller,
+    out: *mut fp_controller_stats,
+) -> fp_status {
+    ffi!({
+        let c = need!(controller, "controller");
+        let out = need_mut!(out, "out");
+        let s = c.controller.stats();
+        *out = fp_controller_stats {
+            ticks: s.ticks,
+            chunks: s.chunks,
+            misses: s.misses,
+            holds: s.holds,
+            errors: s.errors,
+            worst_inference_ns: s.worst_inference.as_nanos().min(u64::MAX as u128) as u64,
+            routes: s.routes,
+            last_routes: s.last_routes,
+            last_routes_len: s.last_routes_len,
+        };
+        fp_status::FP_STATUS_OK
+    })
+}
+
+const _: () = assert!(MAX_ROUTES == 16, "the C structs use 16-slot route arrays");
