@@ -1,0 +1,44 @@
+//! `include/failpatch.h` is what cbindgen generates from `runtime/src/ffi.rs`: changing
+//! a public C signature without regenerating the checked-in header fails this test.
+//! Regenerate with `FAILPATCH_BLESS=1 cargo test -p failpatch --test header`.
+
+use std::path::Path;
+
+#[test]
+fn the_checked_in_header_matches_a_fresh_generation() {
+    let crate_dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let config =
+        cbindgen::Config::from_file(crate_dir.join("cbindgen.toml")).expect("cbindgen.toml");
+    let bindings = cbindgen::Builder::new()
+        .with_config(config)
+        .with_src(crate_dir.join("src/ffi.rs"))
+        .generate()
+        .expect("cbindgen generates the header");
+    let mut fresh = Vec::new();
+    bindings.write(&mut fresh);
+    let header = crate_dir.join("../include/failpatch.h");
+    if std::env::var_os("FAILPATCH_BLESS").is_some() {
+        std::fs::write(&header, &fresh).expect("write include/failpatch.h");
+    }
+    let checked_in = std::fs::read(&header).unwrap_or_default();
+    assert!(
+        checked_in == fresh,
+        "include/failpatch.h is stale: run `FAILPATCH_BLESS=1 cargo test -p failpatch --test header` and commit it"
+    );
+    let text = String::from_utf8(fresh).unwrap();
+    for symbol in [
+        "fp_version",
+        "fp_last_error",
+        "fp_reb_load",
+        "fp_reb_free",
+        "fp_reb_dims",
+        "fp_patcher_new",
+        "fp_patcher_free",
+        "fp_patcher_patch",
+    ] {
+        assert!(
+            text.contains(&format!("{symbol}(")),
+            "the minimum surface has {symbol}"
+        );
+    }
+}
