@@ -223,10 +223,13 @@ fn errors_are_one_line_with_a_non_zero_status() {
 
 #[test]
 fn demo_runs_and_reports_routes_and_latency() {
-    let o = failpatch(&["demo", "--chunks", "3"]);
+    let o = failpatch(&["demo", "--chunks", "2"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = stdout(&o);
-    assert!(text.contains("chunk   2: routes ["), "{text}");
-    assert!(text.contains("route use over 30 steps"), "{text}");
+    assert!(text.contains("[tract] routes per denoising step"), "{text}");
+    assert!(text.contains("chunk 1: routes ["), "{text}");
+    for stage in ["prefix:", "step  :", "patch :", "chunk :"] {
+        assert!(text.contains(stage), "{stage} in {text}");
+    }
     assert!(text.contains("p99.9"), "{text}");
 }
