@@ -17,7 +17,7 @@
  * Result of every fallible call. Values are stable: they never change meaning, and
  * retired values stay reserved.
  */
-typedef enum {
+enum fp_status {
   /**
    * Success.
    */
@@ -62,12 +62,12 @@ typedef enum {
    * A required component is unavailable (e.g. the ONNX Runtime library).
    */
   FP_STATUS_UNAVAILABLE = 10,
-} fp_status;
+};
 
 /**
  * Engine for the policy graphs.
  */
-typedef enum {
+enum fp_backend {
   /**
    * tract (pure Rust, the default).
    */
@@ -76,12 +76,16 @@ typedef enum {
    * ONNX Runtime (library from ORT_DYLIB_PATH or a venv's onnxruntime wheel).
    */
   FP_BACKEND_ORT = 1,
-} fp_backend;
+  /**
+   * A policy-backend plugin (contract 5): set `plugin` to "PATH[?config]".
+   */
+  FP_BACKEND_PLUGIN = 2,
+};
 
 /**
  * Element type of an input tensor.
  */
-typedef enum {
+enum fp_dtype {
   /**
    * float.
    */
@@ -102,12 +106,12 @@ typedef enum {
    * bool / uint8_t (0 or 1).
    */
   FP_DTYPE_BOOL = 4,
-} fp_dtype;
+};
 
 /**
  * Where a tick's action came from.
  */
-typedef enum {
+enum fp_tick_status {
   /**
    * A fresh action of the current chunk.
    */
@@ -120,32 +124,32 @@ typedef enum {
    * The chunk ran out before the next arrived: the last action is repeated.
    */
   FP_TICK_HELD = 2,
-} fp_tick_status;
+};
 
 /**
  * A replanning controller (one thread ticks it).
  */
-typedef struct fp_controller fp_controller;
+struct fp_controller;
 
 /**
  * A patcher with scratch for `max_rows` rows (one thread at a time).
  */
-typedef struct fp_patcher fp_patcher;
+struct fp_patcher;
 
 /**
  * A loaded frozen policy with its backend (one thread at a time).
  */
-typedef struct fp_policy fp_policy;
+struct fp_policy;
 
 /**
  * A loaded REB (immutable; thread-safe).
  */
-typedef struct fp_reb fp_reb;
+struct fp_reb;
 
 /**
  * Dimensions of a REB.
  */
-typedef struct {
+struct fp_reb_dims {
   /**
    * d: action hidden width.
    */
@@ -162,12 +166,12 @@ typedef struct {
    * A: width of the REB's action_proj; 0 when it has none.
    */
   size_t action_dim;
-} fp_reb_dims;
+};
 
 /**
  * What one patch did.
  */
-typedef struct {
+struct fp_patch_info {
   /**
    * The route applied: 0 = Null, r >= 1 = expert r.
    */
@@ -180,22 +184,26 @@ typedef struct {
    * Router probabilities p_0..p_K.
    */
   float probs[16];
-} fp_patch_info;
+};
 
 /**
  * Options of `fp_policy_load`; start from `fp_policy_options_default()`.
  */
-typedef struct {
+struct fp_policy_options {
   /**
    * The engine.
    */
-  fp_backend backend;
-} fp_policy_options;
+  enum fp_backend backend;
+  /**
+   * For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
+   */
+  const char *plugin;
+};
 
 /**
  * Dimensions of a policy.
  */
-typedef struct {
+struct fp_policy_dims {
   /**
    * H: steps per chunk.
    */
@@ -224,12 +232,12 @@ typedef struct {
    * Number of observation inputs.
    */
   size_t num_inputs;
-} fp_policy_dims;
+};
 
 /**
  * A borrowed input tensor (the caller owns the buffers).
  */
-typedef struct {
+struct fp_tensor {
   /**
    * Input name, NUL-terminated (as in the policy's manifest).
    */
@@ -237,7 +245,7 @@ typedef struct {
   /**
    * Element type.
    */
-  fp_dtype dtype;
+  enum fp_dtype dtype;
   /**
    * Dimensions (`rank` values).
    */
@@ -254,12 +262,12 @@ typedef struct {
    * Size of `data` in bytes.
    */
   size_t byte_len;
-} fp_tensor;
+};
 
 /**
  * Options of `fp_controller_new`; start from `fp_controller_options_default()`.
  */
-typedef struct {
+struct fp_controller_options {
   /**
    * Steps executed per chunk (0 = the manifest's n_exec, 25 for pi0.5).
    */
@@ -279,13 +287,17 @@ typedef struct {
   /**
    * The engine.
    */
-  fp_backend backend;
-} fp_controller_options;
+  enum fp_backend backend;
+  /**
+   * For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
+   */
+  const char *plugin;
+};
 
 /**
  * Controller counters.
  */
-typedef struct {
+struct fp_controller_stats {
   /**
    * Ticks served.
    */
@@ -322,7 +334,7 @@ typedef struct {
    * Valid entries in `last_routes`.
    */
   size_t last_routes_len;
-} fp_controller_stats;
+};
 
 #ifdef __cplusplus
 extern "C" {
@@ -342,27 +354,27 @@ const char *fp_last_error(void);
 /**
  * Loads a REB (safetensors, contract 1). Thread-safe result; free with `fp_reb_free`.
  */
-fp_status fp_reb_load(const char *path, fp_reb **out);
+enum fp_status fp_reb_load(const char *path, struct fp_reb **out);
 
 /**
  * Frees a REB (NULL is a no-op). Patchers created from it keep their own reference.
  */
-void fp_reb_free(fp_reb *reb);
+void fp_reb_free(struct fp_reb *reb);
 
 /**
  * The REB's dimensions.
  */
-fp_status fp_reb_dims(const fp_reb *reb, fp_reb_dims *out);
+enum fp_status fp_reb_dims(const struct fp_reb *reb, struct fp_reb_dims *out);
 
 /**
  * A patcher with scratch for up to `max_rows` rows. One thread at a time.
  */
-fp_status fp_patcher_new(const fp_reb *reb, size_t max_rows, fp_patcher **out);
+enum fp_status fp_patcher_new(const struct fp_reb *reb, size_t max_rows, struct fp_patcher **out);
 
 /**
  * Frees a patcher (NULL is a no-op).
  */
-void fp_patcher_free(fp_patcher *patcher);
+void fp_patcher_free(struct fp_patcher *patcher);
 
 /**
  * Patches `rows` x `dim` hidden states (row-major). Writes `v` (`rows * A` floats) to
@@ -370,98 +382,119 @@ void fp_patcher_free(fp_patcher *patcher);
  * NULL/0 to skip), and the route to `info_out` (may be NULL). Allocation-free; on any
  * error nothing is written.
  */
-fp_status fp_patcher_patch(fp_patcher *patcher,
-                           const float *hidden,
-                           size_t rows,
-                           size_t dim,
-                           float *action_out,
-                           size_t action_len,
-                           float *hidden_out,
-                           size_t hidden_len,
-                           fp_patch_info *info_out);
+enum fp_status fp_patcher_patch(struct fp_patcher *patcher,
+                                const float *hidden,
+                                size_t rows,
+                                size_t dim,
+                                float *action_out,
+                                size_t action_len,
+                                float *hidden_out,
+                                size_t hidden_len,
+                                struct fp_patch_info *info_out);
 
 /**
  * Default policy options (tract backend).
  */
-fp_policy_options fp_policy_options_default(void);
+struct fp_policy_options fp_policy_options_default(void);
 
 /**
  * Loads a policy directory (contract 2). `options` may be NULL for the defaults.
  */
-fp_status fp_policy_load(const char *dir, const fp_policy_options *options, fp_policy **out);
+enum fp_status fp_policy_load(const char *dir,
+                              const struct fp_policy_options *options,
+                              struct fp_policy **out);
 
 /**
  * Frees a policy (NULL is a no-op).
  */
-void fp_policy_free(fp_policy *policy);
+void fp_policy_free(struct fp_policy *policy);
 
 /**
  * The policy's dimensions.
  */
-fp_status fp_policy_dims(const fp_policy *policy, fp_policy_dims *out);
+enum fp_status fp_policy_dims(const struct fp_policy *policy, struct fp_policy_dims *out);
 
 /**
  * Produces one chunk. `noise` (`H * A` floats) may be NULL to draw N(0, I) from `seed`.
  * `patcher` may be NULL to run the base policy. Writes `H * robot_dims` actions to
  * `actions_out` and, when `routes_out` is not NULL, `N` routes.
  */
-fp_status fp_policy_infer(fp_policy *policy,
-                          const fp_tensor *inputs,
-                          size_t num_inputs,
-                          const float *noise,
-                          size_t noise_len,
-                          uint64_t seed,
-                          fp_patcher *patcher,
-                          float *actions_out,
-                          size_t actions_len,
-                          uint32_t *routes_out,
-                          size_t routes_len);
+enum fp_status fp_policy_infer(struct fp_policy *policy,
+                               const struct fp_tensor *inputs,
+                               size_t num_inputs,
+                               const float *noise,
+                               size_t noise_len,
+                               uint64_t seed,
+                               struct fp_patcher *patcher,
+                               float *actions_out,
+                               size_t actions_len,
+                               uint32_t *routes_out,
+                               size_t routes_len);
 
 /**
  * Default controller options: the manifest's n_exec, lead 5 ticks, no blending, seed 0,
  * tract.
  */
-fp_controller_options fp_controller_options_default(void);
+struct fp_controller_options fp_controller_options_default(void);
 
 /**
  * Starts a controller on the policy in `policy_dir`, patched by `reb` (may be NULL for
  * the base policy). `options` may be NULL for the defaults. The controller runs
  * inference on its own thread; one thread ticks it.
  */
-fp_status fp_controller_new(const char *policy_dir,
-                            const fp_reb *reb,
-                            const fp_controller_options *options,
-                            fp_controller **out);
+enum fp_status fp_controller_new(const char *policy_dir,
+                                 const struct fp_reb *reb,
+                                 const struct fp_controller_options *options,
+                                 struct fp_controller **out);
 
 /**
  * Stops the inference thread and frees the controller (NULL is a no-op).
  */
-void fp_controller_free(fp_controller *controller);
+void fp_controller_free(struct fp_controller *controller);
 
 /**
  * Pushes the latest observation (copied; used by the next inference).
  */
-fp_status fp_controller_push_observation(fp_controller *controller,
-                                         const fp_tensor *inputs,
-                                         size_t num_inputs);
+enum fp_status fp_controller_push_observation(struct fp_controller *controller,
+                                              const struct fp_tensor *inputs,
+                                              size_t num_inputs);
 
 /**
  * The next action (`robot_dims` floats into `action_out`); never blocks on inference.
  * `status_out` says whether the action is fresh, held, or not ready (then
  * `action_out` is untouched).
  */
-fp_status fp_controller_tick(fp_controller *controller,
-                             float *action_out,
-                             size_t action_len,
-                             fp_tick_status *status_out);
+enum fp_status fp_controller_tick(struct fp_controller *controller,
+                                  float *action_out,
+                                  size_t action_len,
+                                  enum fp_tick_status *status_out);
 
 /**
  * The controller's counters.
  */
-fp_status fp_controller_stats(const fp_controller *controller, fp_controller_stats *out);
+enum fp_status fp_controller_stats(const struct fp_controller *controller,
+                                   struct fp_controller_stats *out);
 
 #ifdef __cplusplus
 }  // extern "C"
 #endif  // __cplusplus
 
 #endif  /* FAILPATCH_H */
+
+#ifndef FAILPATCH_TYPEDEFS
+#define FAILPATCH_TYPEDEFS
+/* Plain names for every type but the three that share a name with a function
+ * (use `struct fp_reb_dims`, `struct fp_policy_dims`, `struct fp_controller_stats`). */
+typedef enum fp_status fp_status;
+typedef enum fp_dtype fp_dtype;
+typedef enum fp_backend fp_backend;
+typedef enum fp_tick_status fp_tick_status;
+typedef struct fp_reb fp_reb;
+typedef struct fp_patcher fp_patcher;
+typedef struct fp_policy fp_policy;
+typedef struct fp_controller fp_controller;
+typedef struct fp_patch_info fp_patch_info;
+typedef struct fp_tensor fp_tensor;
+typedef struct fp_policy_options fp_policy_options;
+typedef struct fp_controller_options fp_controller_options;
+#endif

@@ -9,6 +9,10 @@ need_apt=()
 command -v gcc >/dev/null || need_apt+=(gcc)
 command -v g++ >/dev/null || need_apt+=(g++)
 command -v python3 >/dev/null || need_apt+=(python3 python3-venv)
+# tests/c_abi.rs: the CMake package, the pkg-config file, and memcheck of the C tests.
+command -v cmake >/dev/null || need_apt+=(cmake)
+command -v pkg-config >/dev/null || need_apt+=(pkg-config)
+command -v valgrind >/dev/null || need_apt+=(valgrind)
 if ((${#need_apt[@]})); then
   if command -v apt-get >/dev/null; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
@@ -31,4 +35,6 @@ cargo fmt --all --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
 .venv/bin/python tests/reference/test_reference.py
 .venv/bin/python tests/reference/test_policy_reference.py
-cargo test --workspace --locked
+cargo build -p failpatch-ort-plugin --locked  # the cdylib runtime/tests/plugin.rs loads
+# FAILPATCH_REQUIRE_TOOLS: tests/c_abi.rs fails instead of skipping when a tool is missing.
+FAILPATCH_REQUIRE_TOOLS=1 cargo test --workspace --locked --no-fail-fast

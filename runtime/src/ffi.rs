@@ -117,6 +117,8 @@ pub enum fp_backend {
     FP_BACKEND_TRACT = 0,
     /// ONNX Runtime (library from ORT_DYLIB_PATH or a venv's onnxruntime wheel).
     FP_BACKEND_ORT = 1,
+    /// A policy-backend plugin (contract 5): set `plugin` to "PATH[?config]".
+    FP_BACKEND_PLUGIN = 2,
 }
 
 /// Options of `fp_policy_load`; start from `fp_policy_options_default()`.
@@ -125,6 +127,8 @@ pub enum fp_backend {
 pub struct fp_policy_options {
     /// The engine.
     pub backend: fp_backend,
+    /// For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
+    pub plugin: *const c_char,
 }
 
 /// Dimensions of a policy.
@@ -161,6 +165,8 @@ pub struct fp_controller_options {
     pub seed: u64,
     /// The engine.
     pub backend: fp_backend,
+    /// For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
+    pub plugin: *const c_char,
 }
 
 /// Where a tick's action came from.
@@ -501,14 +507,27 @@ pub unsafe extern "C" fn fp_patcher_patch(
 pub extern "C" fn fp_policy_options_default() -> fp_policy_options {
     fp_policy_options {
         backend: fp_backend::FP_BACKEND_TRACT,
+        plugin: std::ptr::null(),
     }
 }
 
-fn kind(backend: fp_backend) -> BackendKind {
-    match backend {
+/// Loads a policy on the backend the options name.
+fn load_policy(dir: &str, backend: fp_backend, plugin: *const c_char) -> Result<Policy, fp_status> {
+    let dir = std::path::Path::new(dir);
+    let kind = match backend {
         fp_backend::FP_BACKEND_TRACT => BackendKind::Tract,
         fp_backend::FP_BACKEND_ORT => BackendKind::Ort,
-    }
+        fp_backend::FP_BACKEND_PLUGIN => {
+            let location = c_str(plugin, "options.plugin")?;
+            let (path, config) = crate::backend::plugin::split_location(location);
+            let export =
+                crate::policy::PolicyExport::load(dir).map_err(|e| fail(policy_status(&e), e))?;
+            let backend = crate::backend::plugin::load(&export.spec, &path, &config)
+                .map_err(|e| fail(fp_status::FP_STATUS_BACKEND, e))?;
+            return Ok(Policy::with_backend(export, Box::new(backend)));
+        }
+    };
+    Policy::load(dir, kind).map_err(|e| fail(policy_status(&e), e))
 }
 
 /// Loads a policy directory (contract 2). `options` may be NULL for the defaults.
@@ -527,12 +546,12 @@ pub unsafe extern "C" fn fp_policy_load(
         let options = unsafe { options.as_ref() }
             .copied()
             .unwrap_or_else(|| fp_policy_options_default());
-        match Policy::load(std::path::Path::new(dir), kind(options.backend)) {
+        match load_policy(dir, options.backend, options.plugin) {
             Ok(policy) => {
                 *out = Box::into_raw(Box::new(fp_policy { policy }));
                 fp_status::FP_STATUS_OK
             }
-            Err(e) => fail(policy_status(&e), e),
+            Err(status) => status,
         }
     })
 }
@@ -772,6 +791,7 @@ pub extern "C" fn fp_controller_options_default() -> fp_controller_options {
         blend: d.blend,
         seed: d.seed,
         backend: fp_backend::FP_BACKEND_TRACT,
+        plugin: std::ptr::null(),
     }
 }
 
@@ -794,9 +814,9 @@ pub unsafe extern "C" fn fp_controller_new(
         let o = unsafe { options.as_ref() }
             .copied()
             .unwrap_or_else(|| fp_controller_options_default());
-        let policy = match Policy::load(std::path::Path::new(dir), kind(o.backend)) {
+        let policy = match load_policy(dir, o.backend, o.plugin) {
             Ok(p) => p,
-            Err(e) => return fail(policy_status(&e), e),
+            Err(status) => return status,
         };
         let patcher = match unsafe { reb.as_ref() } {
             Some(r) => match Patcher::new(r.reb.clone(), policy.manifest().horizon) {

@@ -106,9 +106,10 @@ enum Command {
         /// Seed of the noise when --noise is not given.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// The engine that runs the graphs.
-        #[arg(long, value_enum, default_value_t = BackendArg::Tract)]
-        backend: BackendArg,
+        /// The engine that runs the graphs: tract, ort, or plugin:PATH[?config] (a
+        /// policy-backend shared library, contract 5).
+        #[arg(long, default_value = "tract")]
+        backend: String,
         /// Output safetensors: `actions`, `actions_normalized`, `routes`.
         #[arg(long)]
         out: PathBuf,
@@ -166,17 +167,22 @@ enum VariantArg {
     Noprefix,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum BackendArg {
-    Tract,
-    Ort,
-}
-
-impl BackendArg {
-    fn kind(self) -> BackendKind {
-        match self {
-            BackendArg::Tract => BackendKind::Tract,
-            BackendArg::Ort => BackendKind::Ort,
+/// Loads a policy on `backend`: "tract", "ort" or "plugin:PATH[?config]".
+fn load_policy(dir: &Path, backend: &str) -> Result<Policy, String> {
+    match backend {
+        "tract" => Policy::load(dir, BackendKind::Tract).map_err(|e| e.to_string()),
+        "ort" => Policy::load(dir, BackendKind::Ort).map_err(|e| e.to_string()),
+        other => {
+            let Some(location) = other.strip_prefix("plugin:") else {
+                return Err(format!(
+                    "unknown backend {other:?}: use tract, ort or plugin:PATH[?config]"
+                ));
+            };
+            let (path, config) = failpatch::backend::plugin::split_location(location);
+            let export = PolicyExport::load(dir).map_err(|e| e.to_string())?;
+            let backend = failpatch::backend::plugin::load(&export.spec, &path, &config)
+                .map_err(|e| e.to_string())?;
+            Ok(Policy::with_backend(export, Box::new(backend)))
         }
     }
 }
@@ -213,7 +219,7 @@ fn main() -> ExitCode {
             &obs,
             noise.as_deref(),
             seed,
-            backend.kind(),
+            &backend,
             &out,
         ),
         Command::Bench {
@@ -277,10 +283,10 @@ fn run(
     obs: &Path,
     noise: Option<&Path>,
     seed: u64,
-    backend: BackendKind,
+    backend: &str,
     out: &Path,
 ) -> Result<(), String> {
-    let mut policy = Policy::load(policy_dir, backend).map_err(|e| e.to_string())?;
+    let mut policy = load_policy(policy_dir, backend)?;
     let m = policy.manifest().clone();
     let observation = Observation::load(obs, &m.observation).map_err(|e| e.to_string())?;
     let noise_values = match noise {

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 
 #[cfg(feature = "ort")]
 pub mod ort;
+pub mod plugin;
 pub mod tract;
 
 /// Which engine runs the graphs.

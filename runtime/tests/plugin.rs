@@ -1,0 +1,944 @@
+//! Plugins (contract 5): one backend conformance suite run against tract, ort, the C
+//! plugin (`examples/plugins/analytic_policy.c`, with and without a prefix) and the Rust
+//! ort plugin (`plugins/ort-plugin`); and every bad plugin gets a clear error, never a
+//! crash.
+//!
+//! The C plugin is compiled with gcc here. The Rust plugin is a cdylib that `cargo test`
+//! does not build (and a nested `cargo build` would wait on the lock `cargo test` holds):
+//! `scripts/test.sh` builds it first with `cargo build -p failpatch-ort-plugin`.
+
+use failpatch::backend::plugin::{self, PluginBackend, PluginLibrary};
+use failpatch::backend::{BackendError, BackendKind, BackendSpec, PolicyBackend};
+use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
+use failpatch::policy::{Chunk, Noise, Observation, Policy, PolicyError, PolicyExport, TensorData};
+use prost::Message;
+use safetensors::tensor::{Dtype, TensorView};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
+use tract_onnx::pb::{
+    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
+};
+
+/// Agreement with the in-process (tract) result, absolute, on normalised actions and Z.
+const TOLERANCE: f32 = 1e-4;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+// ---------------------------------------------------------------------------------------
+// Building the plugins
+
+/// Compiles `source` into a shared library with gcc; panics with gcc's output on failure.
+fn gcc(source: &str, defines: &[&str], out: &Path) {
+    let output = Command::new("gcc")
+        .args([
+            "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC",
+        ])
+        .args(defines)
+        .arg("-I")
+        .arg(root().join("include"))
+        .arg(root().join(source))
+        .arg("-o")
+        .arg(out)
+        .arg("-lm")
+        .output()
+        .expect("gcc runs (scripts/test.sh installs it)");
+    assert!(
+        output.status.success(),
+        "gcc {source} {defines:?}:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// The C plugins, compiled once per test process.
+struct CPlugins {
+    _dir: tempfile::TempDir,
+    analytic: PathBuf,
+    analytic_no_prefix: PathBuf,
+    bad: PathBuf,
+    no_entry: PathBuf,
+    major: PathBuf,
+    small: PathBuf,
+    null_run_step: PathBuf,
+    not_a_library: PathBuf,
+}
+
+fn c_plugins() -> &'static CPlugins {
+    static PLUGINS: OnceLock<CPlugins> = OnceLock::new();
+    PLUGINS.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let lib = |name: &str| dir.path().join(format!("lib{name}.so"));
+        let analytic = "examples/plugins/analytic_policy.c";
+        let bad = "examples/plugins/bad/bad_plugin.c";
+        gcc(analytic, &[], &lib("analytic"));
+        gcc(
+            analytic,
+            &["-DANALYTIC_NO_PREFIX"],
+            &lib("analytic_no_prefix"),
+        );
+        gcc(bad, &[], &lib("bad"));
+        gcc(bad, &["-DBAD_NO_ENTRY"], &lib("no_entry"));
+        gcc(bad, &["-DBAD_MAJOR"], &lib("major"));
+        gcc(bad, &["-DBAD_SMALL"], &lib("small"));
+        gcc(bad, &["-DBAD_NULL_RUN_STEP"], &lib("null_run_step"));
+        std::fs::write(lib("not_a_library"), "this is not an ELF file\n").unwrap();
+        CPlugins {
+            analytic: lib("analytic"),
+            analytic_no_prefix: lib("analytic_no_prefix"),
+            bad: lib("bad"),
+            no_entry: lib("no_entry"),
+            major: lib("major"),
+            small: lib("small"),
+            null_run_step: lib("null_run_step"),
+            not_a_library: lib("not_a_library"),
+            _dir: dir,
+        }
+    })
+}
+
+/// `target/<profile>/libfailpatch_ort_plugin.so`, next to this test's `deps/` directory,
+/// brought up to date once per test process with `$CARGO build -p failpatch-ort-plugin`.
+///
+/// cargo 1.95 does not hold the build-directory lock while tests run, so the nested build
+/// does not deadlock (checked); should a cargo hold it, the build is abandoned after
+/// 10 minutes with a clear message. `scripts/test.sh` builds the plugin before
+/// `cargo test`, so the nested build is normally a no-op.
+fn ort_plugin() -> PathBuf {
+    static PATH: OnceLock<PathBuf> = OnceLock::new();
+    PATH.get_or_init(|| {
+        let exe = std::env::current_exe().expect("test executable path");
+        let profile_dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("target/<profile>/deps/<test>");
+        let name = format!(
+            "{}failpatch_ort_plugin{}",
+            std::env::consts::DLL_PREFIX,
+            std::env::consts::DLL_SUFFIX
+        );
+        let path = profile_dir.join(name);
+        let hint = "build it with `cargo build -p failpatch-ort-plugin` (same profile as the tests; scripts/test.sh does)";
+        if let Some(cargo) = std::env::var_os("CARGO") {
+            let mut build = Command::new(cargo);
+            build.args(["build", "-p", "failpatch-ort-plugin"]);
+            if profile_dir.file_name().is_some_and(|n| n == "release") {
+                build.arg("--release");
+            }
+            if let Some(target) = profile_dir.parent() {
+                build.env("CARGO_TARGET_DIR", target);
+            }
+            // stderr goes to a file: a pipe read only at the end could fill up and block.
+            let log = tempfile::NamedTempFile::new().expect("temp file");
+            let mut child = build
+                .current_dir(root())
+                .stdout(std::process::Stdio::null())
+                .stderr(log.reopen().expect("reopen the log"))
+                .spawn()
+                .expect("run cargo");
+            let started = std::time::Instant::now();
+            let status = loop {
+                if let Some(status) = child.try_wait().expect("wait for cargo") {
+                    break status;
+                }
+                if started.elapsed() > std::time::Duration::from_secs(600) {
+                    let _ = child.kill();
+                    panic!("`cargo build -p failpatch-ort-plugin` did not finish in 10 minutes (waiting on the cargo lock?): {hint}");
+                }
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            };
+            let stderr = std::fs::read_to_string(log.path()).unwrap_or_default();
+            assert!(status.success(), "cargo build -p failpatch-ort-plugin failed:\n{stderr}");
+        }
+        assert!(path.is_file(), "{} is missing: {hint}", path.display());
+        path
+    })
+    .clone()
+}
+
+// ---------------------------------------------------------------------------------------
+// The analytic policy as ONNX (the twin of analytic_policy.c)
+
+const SEED: u64 = 3;
+const H: usize = 8;
+const A: usize = 6;
+const D: usize = 64;
+const N: usize = 4;
+const IMAGE: usize = 8;
+const LANG: usize = 5;
+
+/// splitmix64, as in analytic_policy.c.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [-0.5, 0.5), exactly as the C plugin draws it.
+    fn draw(&mut self) -> f32 {
+        ((self.next() >> 40) as f32 / 16_777_216.0 * 2.0 - 1.0) * 0.5
+    }
+
+    fn draws(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.draw()).collect()
+    }
+}
+
+fn value_info(name: &str, elem: DataType, dims: &[usize]) -> ValueInfoProto {
+    let dim = dims
+        .iter()
+        .map(|&x| tensor_shape_proto::Dimension {
+            value: Some(tensor_shape_proto::dimension::Value::DimValue(x as i64)),
+            ..Default::default()
+        })
+        .collect();
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: elem as i32,
+                shape: Some(TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn initializer(name: &str, dims: &[usize], values: Vec<f32>) -> TensorProto {
+    TensorProto {
+        name: name.into(),
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: DataType::Float as i32,
+        float_data: values,
+        ..Default::default()
+    }
+}
+
+fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
+    NodeProto {
+        name: format!("{op}_{output}"),
+        op_type: op.into(),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        attribute,
+        ..Default::default()
+    }
+}
+
+fn model(graph: GraphProto) -> Vec<u8> {
+    ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: 17,
+        }],
+        producer_name: "failpatch-plugin-test".into(),
+        graph: Some(graph),
+        ..Default::default()
+    }
+    .encode_to_vec()
+}
+
+/// Writes the analytic policy (prefix `ctx = c + mean(image_0) * k`, step
+/// `Z = tanh(x_t W + t u + ctx)`) with the C plugin's weights for `SEED`.
+fn write_analytic_policy(dir: &Path) {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut rng = SplitMix(SEED);
+    let w = rng.draws(A * D);
+    let u = rng.draws(D);
+    let c = rng.draws(D);
+    let k = rng.draws(D);
+    let prefix = GraphProto {
+        name: "analytic_prefix".into(),
+        node: vec![
+            node(
+                "ReduceMean",
+                &["image_0"],
+                "mean",
+                vec![AttributeProto {
+                    name: "keepdims".into(),
+                    r#type: AttributeType::Int as i32,
+                    i: 0,
+                    ..Default::default()
+                }],
+            ),
+            node("Mul", &["mean", "k"], "mk", vec![]),
+            node("Add", &["mk", "c"], "ctx", vec![]),
+        ],
+        initializer: vec![initializer("k", &[D], k), initializer("c", &[D], c)],
+        input: vec![value_info(
+            "image_0",
+            DataType::Float,
+            &[1, 3, IMAGE, IMAGE],
+        )],
+        output: vec![value_info("ctx", DataType::Float, &[D])],
+        ..Default::default()
+    };
+    let step = GraphProto {
+        name: "analytic_step".into(),
+        node: vec![
+            node("MatMul", &["x_t", "W"], "xw", vec![]),
+            node("Mul", &["timestep", "u"], "tu", vec![]),
+            node("Add", &["xw", "tu"], "pre0", vec![]),
+            node("Add", &["pre0", "ctx"], "pre", vec![]),
+            node("Tanh", &["pre"], "action_hidden", vec![]),
+        ],
+        initializer: vec![initializer("W", &[A, D], w), initializer("u", &[D], u)],
+        input: vec![
+            value_info("ctx", DataType::Float, &[D]),
+            value_info("x_t", DataType::Float, &[1, H, A]),
+            value_info("timestep", DataType::Float, &[1]),
+        ],
+        output: vec![value_info("action_hidden", DataType::Float, &[1, H, D])],
+        ..Default::default()
+    };
+    std::fs::write(dir.join("prefix.onnx"), model(prefix)).unwrap();
+    std::fs::write(dir.join("step.onnx"), model(step)).unwrap();
+
+    let mut rng = SplitMix(SEED + 100);
+    let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let (wv, bv) = (bytes(&rng.draws(A * D)), bytes(&rng.draws(A)));
+    let tensors = vec![
+        (
+            "action_proj.weight",
+            TensorView::new(Dtype::F32, vec![A, D], &wv).unwrap(),
+        ),
+        (
+            "action_proj.bias",
+            TensorView::new(Dtype::F32, vec![A], &bv).unwrap(),
+        ),
+    ];
+    safetensors::serialize_to_file(
+        tensors,
+        None::<HashMap<String, String>>,
+        &dir.join("action_proj.safetensors"),
+    )
+    .unwrap();
+    let manifest = serde_json::json!({
+        "format": "failpatch-policy", "version": 1,
+        "horizon": H, "action_dim": A, "hidden_dim": D, "num_steps": N, "n_exec": 4,
+        "prefix": "prefix.onnx", "step": "step.onnx", "hidden_output": "action_hidden",
+        "action_proj": "action_proj.safetensors",
+        "observation": {
+            "image_0": {"shape": [1, 3, IMAGE, IMAGE], "dtype": "f32"},
+            "lang_tokens": {"shape": [1, LANG], "dtype": "i64"},
+        },
+        "norm": {"q01": vec![-1.0; 4], "q99": vec![1.5; 4]},
+        "robot_action_dims": [0, 1, 2, 3, 4],
+    });
+    std::fs::write(dir.join("policy.json"), manifest.to_string()).unwrap();
+}
+
+fn analytic_config() -> String {
+    format!("seed={SEED};horizon={H};action_dim={A};hidden_dim={D}")
+}
+
+/// The small generated pi0.5-shaped test policy (the shapes of tests/controller.rs).
+fn write_small_test_policy(dir: &Path) {
+    let options = TestPolicyOptions {
+        horizon: 8,
+        action_dim: 6,
+        hidden_dim: 64,
+        num_steps: 4,
+        width: 32,
+        heads: 2,
+        image: 32,
+        patch: 8,
+        lang: 5,
+        vocab: 256,
+        mlp: 32,
+        time: 16,
+        ..TestPolicyOptions::default()
+    };
+    write_test_policy(dir, &options).unwrap();
+}
+
+struct Policies {
+    _dir: tempfile::TempDir,
+    analytic: PathBuf,
+    small: PathBuf,
+}
+
+fn policies() -> &'static Policies {
+    static POLICIES: OnceLock<Policies> = OnceLock::new();
+    POLICIES.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let analytic = dir.path().join("analytic");
+        let small = dir.path().join("small");
+        write_analytic_policy(&analytic);
+        write_small_test_policy(&small);
+        Policies {
+            analytic,
+            small,
+            _dir: dir,
+        }
+    })
+}
+
+/// A deterministic observation for the manifest's inputs.
+fn observation(export: &PolicyExport) -> Observation {
+    let tensors = export
+        .manifest
+        .observation
+        .iter()
+        .map(|spec| {
+            let n = spec.len();
+            let data = match spec.dtype {
+                failpatch::policy::ElemType::F32 => TensorData::F32(
+                    (0..n)
+                        .map(|i| ((i * 7 % 17) as f32 - 8.0) / 8.0 + 0.05)
+                        .collect(),
+                ),
+                failpatch::policy::ElemType::F16 => TensorData::F16(vec![0; n]),
+                failpatch::policy::ElemType::I64 => {
+                    TensorData::I64((0..n).map(|i| (i as i64 * 7) % 256).collect())
+                }
+                failpatch::policy::ElemType::I32 => {
+                    TensorData::I32((0..n).map(|i| (i as i32 * 7) % 256).collect())
+                }
+                failpatch::policy::ElemType::Bool => {
+                    TensorData::Bool((0..n).map(|i| i + 1 < n || n == 1).collect())
+                }
+            };
+            failpatch::policy::InputTensor {
+                name: spec.name.clone(),
+                shape: spec.shape.clone(),
+                data,
+            }
+        })
+        .collect();
+    Observation { tensors }
+}
+
+fn noise(export: &PolicyExport) -> Vec<f32> {
+    let mut rng = SplitMix(42);
+    (0..export.spec.horizon * export.spec.action_dim)
+        .map(|_| rng.draw() * 3.0)
+        .collect()
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+// ---------------------------------------------------------------------------------------
+// The conformance suite
+
+type Factory<'a> = &'a dyn Fn(&BackendSpec) -> Result<Box<dyn PolicyBackend>, BackendError>;
+
+/// What the in-process tract backend gives on `dir`: the chunk and Z of one step.
+struct Reference {
+    chunk: Chunk,
+    hidden: Vec<f32>,
+}
+
+const STEP_T: f32 = 0.75;
+
+fn one_step(backend: &mut dyn PolicyBackend, export: &PolicyExport) -> Vec<f32> {
+    let obs = observation(export);
+    let x = noise(export);
+    let mut hidden = vec![0.0; export.spec.horizon * export.spec.hidden_dim];
+    backend.run_prefix(&obs).unwrap();
+    backend.run_step(&obs, &x, STEP_T, &mut hidden).unwrap();
+    hidden
+}
+
+fn reference(dir: &Path) -> Reference {
+    let export = PolicyExport::load(dir).unwrap();
+    let mut tract = failpatch::backend::tract::TractBackend::new(&export.spec).unwrap();
+    let hidden = one_step(&mut tract, &export);
+    let mut policy = Policy::load(dir, BackendKind::Tract).unwrap();
+    let chunk = policy
+        .infer(&observation(&export), Noise::Given(&noise(&export)), None)
+        .unwrap();
+    Reference { chunk, hidden }
+}
+
+/// Runs the suite on the backend `make` creates for the policy in `dir`.
+fn conformance(label: &str, dir: &Path, make: Factory<'_>, reference: &Reference) {
+    let export = PolicyExport::load(dir).unwrap();
+    let m = export.manifest.clone();
+    let (h, a, d) = (m.horizon, m.action_dim, m.hidden_dim);
+    let obs = observation(&export);
+    let x = noise(&export);
+
+    // Shapes and values of one step, and determinism of the raw step.
+    let mut backend = make(&export.spec).unwrap_or_else(|e| panic!("{label}: create: {e}"));
+    assert!(!backend.name().is_empty(), "{label}: a name");
+    let z = one_step(backend.as_mut(), &export);
+    assert_eq!(z.len(), h * d, "{label}: Z is H * d");
+    assert!(z.iter().all(|v| v.is_finite()), "{label}: finite Z");
+    let again = one_step(backend.as_mut(), &export);
+    assert_eq!(z, again, "{label}: the same step twice gives the same Z");
+    let e = max_diff(&z, &reference.hidden);
+    assert!(e <= TOLERANCE, "{label}: Z differs from tract by {e:e}");
+
+    // A whole chunk through the flow loop: shapes, determinism, agreement.
+    let mut policy = Policy::with_backend(export.clone(), backend);
+    let chunk = policy
+        .infer(&obs, Noise::Given(&x), None)
+        .unwrap_or_else(|e| panic!("{label}: infer: {e}"));
+    assert_eq!(chunk.actions_normalized.len(), h * a, "{label}: [H, A]");
+    assert_eq!(chunk.robot_dims, m.robot_action_dims.len(), "{label}");
+    assert_eq!(chunk.actions.len(), h * chunk.robot_dims, "{label}");
+    assert_eq!(chunk.routes, vec![0; m.num_steps], "{label}: routes");
+    assert_eq!(chunk.timings.steps.len(), m.num_steps, "{label}");
+    let second = policy.infer(&obs, Noise::Given(&x), None).unwrap();
+    assert_eq!(
+        chunk.actions_normalized, second.actions_normalized,
+        "{label}: same noise, same chunk"
+    );
+    let fresh = Policy::with_backend(export.clone(), make(&export.spec).unwrap())
+        .infer(&obs, Noise::Given(&x), None)
+        .unwrap();
+    assert_eq!(
+        chunk.actions_normalized, fresh.actions_normalized,
+        "{label}: a fresh backend gives the same chunk"
+    );
+    for (name, got, want) in [
+        (
+            "actions_normalized",
+            &chunk.actions_normalized,
+            &reference.chunk.actions_normalized,
+        ),
+        ("actions", &chunk.actions, &reference.chunk.actions),
+    ] {
+        let e = max_diff(got, want);
+        assert!(
+            e <= TOLERANCE,
+            "{label}: {name} differs from tract by {e:e}"
+        );
+    }
+
+    // Error paths: a wrong observation and a wrong x_t are errors, not crashes.
+    let mut backend = make(&export.spec).unwrap();
+    let empty = Observation::default();
+    let mut hidden = vec![0.0; h * d];
+    let wrong = backend
+        .run_prefix(&empty)
+        .and_then(|()| backend.run_step(&empty, &x, 1.0, &mut hidden));
+    let e = wrong.expect_err(&format!("{label}: an empty observation is an error"));
+    assert!(e.to_string().contains("missing"), "{label}: {e}");
+    backend.run_prefix(&obs).unwrap();
+    let e = backend
+        .run_step(&obs, &x[1..], 1.0, &mut hidden)
+        .expect_err(&format!("{label}: a short x_t is an error"));
+    assert!(e.to_string().contains("x_t"), "{label}: {e}");
+    // The backend still works after the errors.
+    backend.run_step(&obs, &x, STEP_T, &mut hidden).unwrap();
+    assert!(max_diff(&hidden, &reference.hidden) <= TOLERANCE, "{label}");
+}
+
+fn tract(spec: &BackendSpec) -> Result<Box<dyn PolicyBackend>, BackendError> {
+    failpatch::backend::create(BackendKind::Tract, spec)
+}
+
+fn ort(spec: &BackendSpec) -> Result<Box<dyn PolicyBackend>, BackendError> {
+    failpatch::backend::create(BackendKind::Ort, spec)
+}
+
+fn boxed(b: Result<PluginBackend, BackendError>) -> Result<Box<dyn PolicyBackend>, BackendError> {
+    b.map(|b| Box::new(b) as Box<dyn PolicyBackend>)
+}
+
+#[test]
+fn every_backend_passes_the_suite_on_the_analytic_policy() {
+    let dir = &policies().analytic;
+    let reference = reference(dir);
+    let c = c_plugins();
+    conformance("tract", dir, &tract, &reference);
+    if cfg!(feature = "ort") {
+        conformance("ort", dir, &ort, &reference);
+    }
+    conformance(
+        "C plugin",
+        dir,
+        &|spec| boxed(plugin::load(spec, &c.analytic, &analytic_config())),
+        &reference,
+    );
+    conformance(
+        "C plugin without prefix",
+        dir,
+        &|spec| {
+            boxed(plugin::load(
+                spec,
+                &c.analytic_no_prefix,
+                &analytic_config(),
+            ))
+        },
+        &reference,
+    );
+    if cfg!(feature = "ort") {
+        let path = ort_plugin();
+        let config = dir.to_str().unwrap().to_string();
+        conformance(
+            "Rust ort plugin",
+            dir,
+            &|spec| boxed(plugin::load(spec, &path, &config)),
+            &reference,
+        );
+    }
+}
+
+#[test]
+fn every_backend_passes_the_suite_on_the_generated_test_policy() {
+    let dir = &policies().small;
+    let reference = reference(dir);
+    conformance("tract", dir, &tract, &reference);
+    if cfg!(feature = "ort") {
+        conformance("ort", dir, &ort, &reference);
+        let path = ort_plugin();
+        let config = dir.to_str().unwrap().to_string();
+        conformance(
+            "Rust ort plugin",
+            dir,
+            &|spec| boxed(plugin::load(spec, &path, &config)),
+            &reference,
+        );
+        // The plugin gives what the built-in ort backend gives, to the last bit.
+        let export = PolicyExport::load(dir).unwrap();
+        let (obs, x) = (observation(&export), noise(&export));
+        let builtin = Policy::load(dir, BackendKind::Ort)
+            .unwrap()
+            .infer(&obs, Noise::Given(&x), None)
+            .unwrap();
+        let backend = plugin::load(&export.spec, &path, &config).unwrap();
+        let plugged = Policy::with_backend(export, Box::new(backend))
+            .infer(&obs, Noise::Given(&x), None)
+            .unwrap();
+        assert_eq!(plugged.actions, builtin.actions);
+        assert_eq!(plugged.actions_normalized, builtin.actions_normalized);
+    }
+}
+
+#[test]
+fn the_rust_plugin_reports_the_policy_errors_of_its_config() {
+    if !cfg!(feature = "ort") {
+        return;
+    }
+    let export = PolicyExport::load(&policies().small).unwrap();
+    let path = ort_plugin();
+    let e = plugin::load(&export.spec, &path, "/nonexistent/policy").unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("create failed") && text.contains("/nonexistent/policy"),
+        "{text}"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// Bad plugins
+
+fn analytic_spec() -> BackendSpec {
+    PolicyExport::load(&policies().analytic).unwrap().spec
+}
+
+fn load_error(path: &Path, config: &str) -> String {
+    match plugin::load(&analytic_spec(), path, config) {
+        Ok(_) => panic!("{} ({config}) loaded", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn assert_has(text: &str, parts: &[&str]) {
+    for part in parts {
+        assert!(text.contains(part), "`{part}` not in: {text}");
+    }
+}
+
+#[test]
+fn bad_libraries_are_refused_with_a_clear_error() {
+    let c = c_plugins();
+    let missing = c.analytic.with_file_name("libmissing.so");
+    let small_size = format!(
+        "struct_size is {} bytes",
+        std::mem::size_of::<failpatch_plugin_abi::fp_plugin_entry_header>()
+    );
+    let v1_size = format!(
+        "smaller than the {} bytes of a v1 entry",
+        failpatch_plugin_abi::FP_PLUGIN_ENTRY_V1_SIZE
+    );
+    let cases: [(&Path, &[&str]); 6] = [
+        (&missing, &["libmissing.so", "no such plugin file"]),
+        (
+            &c.not_a_library,
+            &["libnot_a_library.so", "not a loadable shared library"],
+        ),
+        (
+            &c.no_entry,
+            &["libno_entry.so", "exports no `fp_plugin_entry_v1`"],
+        ),
+        (
+            &c.major,
+            &[
+                "libmajor.so",
+                "plugin ABI version 2.0",
+                "this host implements 1.0",
+            ],
+        ),
+        (&c.small, &["libsmall.so", &small_size, &v1_size]),
+        (
+            &c.null_run_step,
+            &[
+                "libnull_run_step.so",
+                "required function `run_step` is NULL",
+            ],
+        ),
+    ];
+    for (path, parts) in cases {
+        assert_has(&load_error(path, "ok"), parts);
+    }
+}
+
+#[test]
+fn a_failing_plugin_gets_its_message_propagated() {
+    let c = c_plugins();
+    assert_has(
+        &load_error(&c.bad, "fail-create"),
+        &[
+            "`bad` create failed (status 3)",
+            "deliberate create failure: config `fail-create`",
+        ],
+    );
+    assert_has(
+        &load_error(&c.bad, "dims"),
+        &[
+            "`bad` produces horizon 9, action_dim 6, hidden_dim 64",
+            "manifest has 8, 6, 64",
+        ],
+    );
+    assert_has(
+        &load_error(&c.analytic, "seed=1;horizon=8"),
+        &["`analytic-c` create failed", "config needs action_dim"],
+    );
+    assert_has(
+        &load_error(&c.analytic, "seed=1;horizon=8;action_dim=6;hidden_dim=32"),
+        &["hidden_dim 32", "manifest has 8, 6, 64"],
+    );
+
+    let export = PolicyExport::load(&policies().analytic).unwrap();
+    let obs = observation(&export);
+    let x = noise(&export);
+    let run = |config: &str| -> PolicyError {
+        let backend = plugin::load(&export.spec, &c.bad, config).unwrap();
+        Policy::with_backend(export.clone(), Box::new(backend))
+            .infer(&obs, Noise::Given(&x), None)
+            .unwrap_err()
+    };
+    let e = run("fail-step");
+    assert!(
+        matches!(e, PolicyError::Backend(BackendError::Run { .. })),
+        "{e:?}"
+    );
+    assert_has(
+        &e.to_string(),
+        &[
+            "`bad` run_step failed (status 7)",
+            "deliberate step failure at t=1.00",
+        ],
+    );
+    // A message without a NUL that fills the buffer is cut at the buffer's end.
+    let e = run("unterminated").to_string();
+    let xs = e.len() - e.trim_end_matches('x').len();
+    assert_eq!(xs, 1023, "{e}");
+    // Success with half of hidden_out unwritten is caught.
+    let e = run("short");
+    assert!(
+        matches!(e, PolicyError::Backend(BackendError::Output { .. })),
+        "{e:?}"
+    );
+    assert_has(
+        &e.to_string(),
+        &[
+            "hidden_out",
+            "non-finite value at index 256 (unwritten or NaN)",
+        ],
+    );
+    // The well-behaved mode of the same library works.
+    let backend = plugin::load(&export.spec, &c.bad, "ok").unwrap();
+    let chunk = Policy::with_backend(export.clone(), Box::new(backend))
+        .infer(&obs, Noise::Given(&x), None)
+        .unwrap();
+    // Z = 0, so v = b_v at every step and the flow moves x by -b_v in all.
+    let bias = &export.projection.bias;
+    let expected: Vec<f32> = x.iter().enumerate().map(|(i, v)| v - bias[i % A]).collect();
+    assert!(max_diff(&chunk.actions_normalized, &expected) <= 1e-5);
+}
+
+#[test]
+fn the_library_lives_as_long_as_its_instances() {
+    let c = c_plugins();
+    let spec = analytic_spec();
+    let library = PluginLibrary::open(&c.analytic).unwrap();
+    assert_eq!(library.name(), "analytic-c");
+    assert!(library.has_prefix());
+    assert_eq!(library.abi_minor(), 0);
+    let first = PluginBackend::new(Arc::clone(&library), &spec, &analytic_config()).unwrap();
+    let second = PluginBackend::new(Arc::clone(&library), &spec, &analytic_config()).unwrap();
+    assert_eq!(Arc::strong_count(&library), 3);
+    drop(library);
+    drop(first);
+    // The library is still loaded for `second`, which runs on another thread.
+    let export = PolicyExport::load(&policies().analytic).unwrap();
+    let expected = {
+        let mut tract = failpatch::backend::tract::TractBackend::new(&export.spec).unwrap();
+        one_step(&mut tract, &export)
+    };
+    let got = std::thread::spawn(move || {
+        let mut second = second;
+        one_step(&mut second, &export)
+    })
+    .join()
+    .unwrap();
+    assert!(max_diff(&got, &expected) <= TOLERANCE);
+    assert!(!PluginLibrary::open(&c.analytic_no_prefix)
+        .unwrap()
+        .has_prefix());
+}
+
+#[test]
+fn plugin_locations_split_at_the_first_question_mark() {
+    assert_eq!(
+        plugin::split_location("/x/libp.so?seed=1;h=2"),
+        (PathBuf::from("/x/libp.so"), "seed=1;h=2".to_string())
+    );
+    assert_eq!(
+        plugin::split_location("libp.so"),
+        (PathBuf::from("libp.so"), String::new())
+    );
+    assert_eq!(
+        plugin::split_location("p.so?a?b"),
+        (PathBuf::from("p.so"), "a?b".to_string())
+    );
+}
+
+/// Writes an observation as safetensors (the `--obs` file of `failpatch run`).
+fn write_observation(path: &Path, obs: &Observation) {
+    let encoded: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = obs
+        .tensors
+        .iter()
+        .map(|t| {
+            let (dtype, bytes): (Dtype, Vec<u8>) = match &t.data {
+                TensorData::F32(v) => {
+                    (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+                TensorData::F16(v) => {
+                    (Dtype::F16, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+                TensorData::I64(v) => {
+                    (Dtype::I64, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+                TensorData::I32(v) => {
+                    (Dtype::I32, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+                TensorData::Bool(v) => (Dtype::BOOL, v.iter().map(|&b| b as u8).collect()),
+            };
+            (t.name.clone(), dtype, t.shape.clone(), bytes)
+        })
+        .collect();
+    let views: Vec<(&str, TensorView<'_>)> = encoded
+        .iter()
+        .map(|(n, d, s, b)| (n.as_str(), TensorView::new(*d, s.clone(), b).unwrap()))
+        .collect();
+    safetensors::serialize_to_file(views, None, path).unwrap();
+}
+
+fn cli_actions(policy: &Path, obs: &Path, backend: &str, out: &Path) -> Vec<f32> {
+    let o = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        .args(["run", "--seed", "7", "--backend", backend, "--policy"])
+        .arg(policy)
+        .arg("--obs")
+        .arg(obs)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{backend}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    failpatch::tensor_file::read_f32(out, "actions")
+        .unwrap()
+        .values
+}
+
+/// `failpatch run --backend plugin:PATH?config` gives the built-in backends' chunk.
+#[test]
+fn cli_run_with_a_plugin_backend_matches_the_built_in_backends() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = policies();
+    for (policy, plugin, builtin) in [
+        (
+            &p.small,
+            format!("plugin:{}?{}", ort_plugin().display(), p.small.display()),
+            "ort",
+        ),
+        (
+            &p.analytic,
+            format!(
+                "plugin:{}?{}",
+                c_plugins().analytic.display(),
+                analytic_config()
+            ),
+            "tract",
+        ),
+    ] {
+        let export = PolicyExport::load(policy).unwrap();
+        let obs = dir.path().join("obs.safetensors");
+        write_observation(&obs, &observation(&export));
+        let ours = cli_actions(
+            policy,
+            &obs,
+            &plugin,
+            &dir.path().join("plugin.safetensors"),
+        );
+        let theirs = cli_actions(
+            policy,
+            &obs,
+            builtin,
+            &dir.path().join("builtin.safetensors"),
+        );
+        assert_eq!(ours.len(), theirs.len());
+        let diff = max_diff(&ours, &theirs);
+        assert!(
+            diff <= TOLERANCE,
+            "{plugin} vs {builtin}: max difference {diff}"
+        );
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        .args([
+            "run",
+            "--backend",
+            "plugin:/nonexistent/libnothing.so",
+            "--policy",
+        ])
+        .arg(&p.small)
+        .arg("--obs")
+        .arg(dir.path().join("obs.safetensors"))
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.lines().count() == 1
+            && err.contains("/nonexistent/libnothing.so"),
+        "{err}"
+    );
+}

@@ -1,0 +1,1003 @@
+//! The C ABI (contract 4) from C and C++, the way users link it: `tests/c/test_reb.c`
+//! (C11) and `tests/c/test_policy.cpp` (C++17) compiled with gcc/g++ against
+//! `include/failpatch.h`, linked with `libfailpatch.so` and once with `libfailpatch.a`,
+//! run plainly, under AddressSanitizer + UndefinedBehaviorSanitizer + LeakSanitizer and
+//! under valgrind; the pkg-config and CMake packages (`pkgconfig/`, `cmake/`,
+//! `scripts/install-c-sdk.sh`); and `examples/cpp_controller` on the pi0.5-shaped test
+//! policy at 50 Hz with zero deadline misses.
+//!
+//! The test builds what it needs itself (`cargo build -p failpatch --lib --bin
+//! failpatch`; cargo releases its build lock before it runs the tests, so this nested
+//! build does not wait on the outer one), into the same target directory and profile as
+//! this test. `FAILPATCH_C_ABI_NO_BUILD=1` skips the build (then the artefacts must
+//! exist). The deadline test links the release library (`cargo build --release -p
+//! failpatch --lib`): the debug library's inference of the pi0.5-shaped policy with
+//! expert routes takes about as long as the 200 ms lead. It demands zero misses when the
+//! worst inference stayed below 160 ms (always with `FAILPATCH_STRICT_DEADLINE=1`).
+//!
+//! Tools: gcc and g++ are required; valgrind, cmake and pkg-config are used when
+//! installed (scripts/test.sh installs them) and their tests are skipped with a message
+//! otherwise, unless `FAILPATCH_REQUIRE_TOOLS=1` (set by scripts/test.sh) makes a missing
+//! tool a failure. `CC` and `CXX` override the compilers.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant};
+
+/// The tests of this file run one at a time: they are CPU-heavy (2 cores are common in
+/// CI) and one of them measures deadlines.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Paths and test data shared by the tests.
+struct Env {
+    root: PathBuf,
+    target_dir: PathBuf,
+    /// `target/<profile>` of this test: libfailpatch.so/.a and the CLI.
+    lib_dir: PathBuf,
+    cli: PathBuf,
+    /// Scratch directory with the generated test data.
+    data: PathBuf,
+}
+
+impl Env {
+    fn path(&self, name: &str) -> PathBuf {
+        self.data.join(name)
+    }
+}
+
+fn cargo() -> PathBuf {
+    std::env::var_os("CARGO")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("cargo"))
+}
+
+/// `target/<profile>` of this test executable (`target/<profile>/deps/c_abi-<hash>`).
+fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("current_exe");
+    let deps = exe.parent().expect("deps dir");
+    assert_eq!(
+        deps.file_name().and_then(|n| n.to_str()),
+        Some("deps"),
+        "unexpected test executable location {}",
+        exe.display()
+    );
+    deps.parent().expect("profile dir").to_path_buf()
+}
+
+/// The cargo arguments selecting the profile whose output directory is `dir`.
+fn profile_args(dir: &Path) -> Vec<String> {
+    match dir.file_name().and_then(|n| n.to_str()) {
+        Some("debug") => vec![],
+        Some("release") => vec!["--release".into()],
+        Some(other) => vec!["--profile".into(), other.into()],
+        None => panic!("profile dir {}", dir.display()),
+    }
+}
+
+/// Builds the failpatch library (and the CLI) for the profile of `dir`.
+fn cargo_build(root: &Path, target_dir: &Path, dir: &Path, what: &[&str]) {
+    if std::env::var_os("FAILPATCH_C_ABI_NO_BUILD").is_some() {
+        return;
+    }
+    let began = Instant::now();
+    let out = Command::new(cargo())
+        .current_dir(root)
+        .args(["build", "--locked", "-p", "failpatch"])
+        .args(what)
+        .args(profile_args(dir))
+        .arg("--target-dir")
+        .arg(target_dir)
+        .stdin(Stdio::null())
+        .output()
+        .expect("run cargo build");
+    assert!(
+        out.status.success(),
+        "cargo build -p failpatch {what:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprintln!(
+        "c_abi: cargo build -p failpatch {what:?} ({}) took {:.1} s",
+        dir.display(),
+        began.elapsed().as_secs_f64()
+    );
+}
+
+fn env() -> &'static Env {
+    static ENV: OnceLock<Env> = OnceLock::new();
+    ENV.get_or_init(|| {
+        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+        assert!(
+            root.join("include/failpatch.h").is_file(),
+            "workspace root {}",
+            root.display()
+        );
+        let lib_dir = profile_dir();
+        let target_dir = lib_dir.parent().unwrap().to_path_buf();
+        cargo_build(
+            &root,
+            &target_dir,
+            &lib_dir,
+            &["--lib", "--bin", "failpatch"],
+        );
+        let cli = lib_dir.join("failpatch");
+        for f in [
+            lib_dir.join("libfailpatch.so"),
+            lib_dir.join("libfailpatch.a"),
+            cli.clone(),
+        ] {
+            assert!(
+                f.is_file(),
+                "{} is missing: run `cargo build -p failpatch --lib --bin failpatch`",
+                f.display()
+            );
+        }
+        let data = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("c_abi");
+        let _ = std::fs::remove_dir_all(&data);
+        std::fs::create_dir_all(&data).unwrap();
+        let env = Env {
+            root,
+            target_dir,
+            lib_dir,
+            cli,
+            data,
+        };
+        let small_reb = [
+            "--hidden-dim",
+            "64",
+            "--expert-dim",
+            "24",
+            "--experts",
+            "3",
+            "--action-dim",
+            "6",
+        ];
+        // Seed 2 routes test_reb's hidden states to expert 1; seed 1 routes some steps of
+        // the small policy to experts (both checked by the C programs).
+        cli_ok(
+            &env,
+            &["init-reb", "--seed", "2"],
+            &small_reb,
+            "reb.safetensors",
+        );
+        cli_ok(
+            &env,
+            &["init-reb", "--seed", "2", "--zero-down"],
+            &small_reb,
+            "zero.safetensors",
+        );
+        cli_ok(
+            &env,
+            &["init-reb", "--seed", "1"],
+            &small_reb,
+            "reb_policy.safetensors",
+        );
+        cli_ok(
+            &env,
+            &["init-reb", "--seed", "3", "--hidden-dim", "32"],
+            &["--expert-dim", "8", "--experts", "2", "--action-dim", "6"],
+            "reb32.safetensors",
+        );
+        cli_ok(&env, &["export-test-policy", "--small"], &[], "small");
+        std::fs::write(
+            env.path("garbage.bin"),
+            b"this is not a safetensors file, but it is long enough to have a header",
+        )
+        .unwrap();
+        env
+    })
+}
+
+/// Runs `failpatch ARGS... EXTRA... --out data/OUT`.
+fn cli_ok(env: &Env, args: &[&str], extra: &[&str], out: &str) {
+    let o = Command::new(&env.cli)
+        .args(args)
+        .args(extra)
+        .arg("--out")
+        .arg(env.path(out))
+        .output()
+        .expect("run failpatch");
+    assert!(
+        o.status.success(),
+        "failpatch {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// Whether `tool` runs (`tool --version`).
+fn have(tool: &str) -> bool {
+    Command::new(tool)
+        .arg("--version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false)
+}
+
+/// Returns false (and says so) when an optional tool is missing; panics instead when
+/// FAILPATCH_REQUIRE_TOOLS is set.
+fn optional_tool(tool: &str) -> bool {
+    if have(tool) {
+        return true;
+    }
+    assert!(
+        std::env::var_os("FAILPATCH_REQUIRE_TOOLS").is_none(),
+        "{tool} is not installed (scripts/test.sh installs it with apt-get)"
+    );
+    eprintln!("c_abi: SKIPPED: {tool} is not installed (scripts/test.sh installs it)");
+    false
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Lang {
+    C,
+    Cxx,
+}
+
+fn compiler(lang: Lang) -> String {
+    let (var, default) = match lang {
+        Lang::C => ("CC", "gcc"),
+        Lang::Cxx => ("CXX", "g++"),
+    };
+    std::env::var(var).unwrap_or_else(|_| default.into())
+}
+
+fn std_flags(lang: Lang) -> Vec<String> {
+    let std = match lang {
+        Lang::C => "-std=c11",
+        Lang::Cxx => "-std=c++17",
+    };
+    [std, "-Wall", "-Wextra", "-Werror", "-pedantic", "-g", "-O1"]
+        .map(String::from)
+        .to_vec()
+}
+
+/// The output of a finished child process.
+struct Run {
+    ok: bool,
+    code: Option<i32>,
+    stdout: String,
+    stderr: String,
+    secs: f64,
+}
+
+impl Run {
+    fn text(&self) -> String {
+        format!(
+            "exit {:?} after {:.1} s\n--- stdout\n{}--- stderr\n{}",
+            self.code, self.secs, self.stdout, self.stderr
+        )
+    }
+}
+
+/// Runs `cmd` to completion, killing it after `limit`.
+fn run(cmd: &mut Command, limit: Duration) -> Run {
+    let began = Instant::now();
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("spawn {cmd:?}: {e}"));
+    let mut pipes = [
+        child
+            .stdout
+            .take()
+            .map(|p| Box::new(p) as Box<dyn Read + Send>),
+        child
+            .stderr
+            .take()
+            .map(|p| Box::new(p) as Box<dyn Read + Send>),
+    ]
+    .map(|p| {
+        std::thread::spawn(move || {
+            let mut text = String::new();
+            if let Some(mut p) = p {
+                let mut bytes = Vec::new();
+                let _ = p.read_to_end(&mut bytes);
+                text = String::from_utf8_lossy(&bytes).into_owned();
+            }
+            text
+        })
+    })
+    .into_iter();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break status;
+        }
+        if began.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            let out = pipes.next().unwrap().join().unwrap();
+            let err = pipes.next().unwrap().join().unwrap();
+            panic!("{cmd:?} did not finish within {limit:?}\n--- stdout\n{out}--- stderr\n{err}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    Run {
+        ok: status.success(),
+        code: status.code(),
+        stdout: pipes.next().unwrap().join().unwrap(),
+        stderr: pipes.next().unwrap().join().unwrap(),
+        secs: began.elapsed().as_secs_f64(),
+    }
+}
+
+fn run_ok(cmd: &mut Command, limit: Duration) -> Run {
+    let what = format!("{cmd:?}");
+    let r = run(cmd, limit);
+    assert!(r.ok, "{what} failed: {}", r.text());
+    r
+}
+
+/// Compiles a probe that only includes the header: (compiled?, compiler output).
+fn header_compiles(env: &Env, lang: Lang) -> (bool, String) {
+    let (name, body) = match lang {
+        Lang::C => (
+            "probe.c",
+            "#include \"failpatch.h\"\nint main(void) { return 0; }\n",
+        ),
+        Lang::Cxx => (
+            "probe.cpp",
+            "#include \"failpatch.h\"\nint main() { return 0; }\n",
+        ),
+    };
+    let src = env.path(name);
+    std::fs::write(&src, body).unwrap();
+    let r = run(
+        Command::new(compiler(lang))
+            .args(std_flags(lang))
+            .arg("-fsyntax-only")
+            .arg(format!("-I{}", env.root.join("include").display()))
+            .arg(&src),
+        Duration::from_secs(60),
+    );
+    (r.ok, r.stderr)
+}
+
+/// How a test program links libfailpatch.
+#[derive(Clone, Copy, PartialEq)]
+enum Link {
+    Shared,
+    Static,
+    Sanitized,
+}
+
+/// Compiles `tests/c/SOURCE` into `data/OUT` and returns the executable.
+fn build(env: &Env, source: &str, out: &str, link: Link) -> PathBuf {
+    let lang = if source.ends_with(".c") {
+        Lang::C
+    } else {
+        Lang::Cxx
+    };
+    let exe = env.path(out);
+    let mut cmd = Command::new(compiler(lang));
+    cmd.args(std_flags(lang))
+        .arg(format!("-I{}", env.root.join("include").display()))
+        .arg(format!("-I{}", env.root.join("tests/c").display()));
+    if link == Link::Sanitized {
+        cmd.args([
+            "-fsanitize=address,undefined",
+            "-fno-omit-frame-pointer",
+            "-fno-sanitize-recover=undefined",
+        ]);
+    }
+    cmd.arg(env.root.join("tests/c").join(source))
+        .arg("-o")
+        .arg(&exe);
+    match link {
+        Link::Shared | Link::Sanitized => {
+            cmd.arg(format!("-L{}", env.lib_dir.display()))
+                .arg(format!("-Wl,-rpath,{}", env.lib_dir.display()))
+                .arg("-lfailpatch");
+        }
+        Link::Static => {
+            // tract's assembly kernels have no .note.GNU-stack: keep the stack
+            // non-executable explicitly (checked below).
+            cmd.arg(env.lib_dir.join("libfailpatch.a"))
+                .arg("-Wl,-z,noexecstack");
+        }
+    }
+    cmd.args(["-lpthread", "-ldl", "-lm"]);
+    let r = run_ok(&mut cmd, Duration::from_secs(300));
+    eprintln!("c_abi: built {out} ({:.1} s)", r.secs);
+    exe
+}
+
+fn reb_args(env: &Env) -> Vec<String> {
+    vec![
+        env.path("reb.safetensors").display().to_string(),
+        env.path("zero.safetensors").display().to_string(),
+        env.path("garbage.bin").display().to_string(),
+        env.data.display().to_string(),
+        env.cli.display().to_string(),
+        env!("CARGO_PKG_VERSION").to_string(),
+    ]
+}
+
+fn policy_args(env: &Env) -> Vec<String> {
+    vec![
+        env.path("small").display().to_string(),
+        env.path("reb_policy.safetensors").display().to_string(),
+        env.path("reb32.safetensors").display().to_string(),
+        env.data.display().to_string(),
+        env.cli.display().to_string(),
+    ]
+}
+
+/// Runs a test program and checks that it reports no failed check.
+fn run_test_program(cmd: &mut Command, name: &str, limit: Duration) -> Run {
+    let r = run(cmd, limit);
+    assert!(r.ok, "{name} failed: {}", r.text());
+    assert!(
+        r.stdout.contains(" checks, 0 failures"),
+        "{name}: {}",
+        r.text()
+    );
+    eprintln!("c_abi: {name}: ok in {:.1} s", r.secs);
+    eprint!("{}", r.stdout);
+    r
+}
+
+#[test]
+fn header_compiles_as_c11_and_cxx17() {
+    let _serial = serial();
+    let env = env();
+    for lang in [Lang::C, Lang::Cxx] {
+        let (ok, errors) = header_compiles(env, lang);
+        assert!(
+            ok,
+            "include/failpatch.h does not compile as {} on its own:\n{errors}",
+            if lang == Lang::C { "C11" } else { "C++17" }
+        );
+    }
+}
+
+#[test]
+fn c_reb_test_passes_linked_shared_and_static() {
+    let _serial = serial();
+    let env = env();
+    let shared = build(env, "test_reb.c", "test_reb", Link::Shared);
+    run_test_program(
+        Command::new(&shared).args(reb_args(env)),
+        "test_reb (shared)",
+        Duration::from_secs(120),
+    );
+    let fixed = build(env, "test_reb.c", "test_reb_static", Link::Static);
+    // The static executable must not need libfailpatch.so, nor get an executable stack.
+    if have("readelf") {
+        let dynamic = run_ok(
+            Command::new("readelf").arg("-dW").arg(&fixed),
+            Duration::from_secs(60),
+        );
+        assert!(
+            !dynamic.stdout.contains("libfailpatch"),
+            "{}",
+            dynamic.stdout
+        );
+        let headers = run_ok(
+            Command::new("readelf").arg("-lW").arg(&fixed),
+            Duration::from_secs(60),
+        );
+        let stack = headers
+            .stdout
+            .lines()
+            .find(|l| l.contains("GNU_STACK"))
+            .expect("GNU_STACK header");
+        assert!(!stack.contains("RWE"), "executable stack: {stack}");
+    }
+    run_test_program(
+        Command::new(&fixed).args(reb_args(env)),
+        "test_reb (static)",
+        Duration::from_secs(120),
+    );
+    let _ = std::fs::remove_file(&fixed); // several hundred MB with the debug library
+}
+
+#[test]
+fn cpp_policy_and_controller_test_passes() {
+    let _serial = serial();
+    let env = env();
+    let exe = build(env, "test_policy.cpp", "test_policy", Link::Shared);
+    run_test_program(
+        Command::new(&exe).args(policy_args(env)),
+        "test_policy",
+        Duration::from_secs(300),
+    );
+}
+
+fn sanitizer_env(cmd: &mut Command) -> &mut Command {
+    cmd.env(
+        "ASAN_OPTIONS",
+        "detect_leaks=1:abort_on_error=0:halt_on_error=1:detect_stack_use_after_return=1",
+    )
+    .env("UBSAN_OPTIONS", "halt_on_error=1:print_stacktrace=1")
+    .env("LSAN_OPTIONS", "report_objects=1")
+}
+
+#[test]
+fn c_and_cpp_tests_are_clean_under_asan_ubsan_and_lsan() {
+    let _serial = serial();
+    let env = env();
+    // The leak checker must see allocations made inside libfailpatch (Rust allocates
+    // with malloc, which LeakSanitizer intercepts): a deliberate leak has to fail.
+    let canary = build(env, "leak_canary.c", "leak_canary_asan", Link::Sanitized);
+    let reb = env.path("reb.safetensors");
+    run_test_program_plain(
+        sanitizer_env(Command::new(&canary).arg(&reb)),
+        "leak_canary",
+    );
+    let leaked = run(
+        sanitizer_env(Command::new(&canary).arg(&reb).arg("leak")),
+        Duration::from_secs(120),
+    );
+    assert!(
+        !leaked.ok
+            && leaked
+                .stderr
+                .contains("LeakSanitizer: detected memory leaks"),
+        "LeakSanitizer did not catch a leaked fp_reb: {}",
+        leaked.text()
+    );
+
+    let reb_exe = build(env, "test_reb.c", "test_reb_asan", Link::Sanitized);
+    let r = run_test_program(
+        sanitizer_env(Command::new(&reb_exe).args(reb_args(env))),
+        "test_reb (ASan+UBSan+LSan)",
+        Duration::from_secs(300),
+    );
+    assert!(!r.stderr.contains("Sanitizer"), "{}", r.text());
+    let policy_exe = build(env, "test_policy.cpp", "test_policy_asan", Link::Sanitized);
+    let r = run_test_program(
+        sanitizer_env(Command::new(&policy_exe).args(policy_args(env))),
+        "test_policy (ASan+UBSan+LSan)",
+        Duration::from_secs(300),
+    );
+    assert!(!r.stderr.contains("Sanitizer"), "{}", r.text());
+}
+
+fn run_test_program_plain(cmd: &mut Command, name: &str) {
+    let r = run(cmd, Duration::from_secs(120));
+    assert!(r.ok, "{name} failed: {}", r.text());
+}
+
+fn valgrind(cmd_args: &[String], exe: &Path) -> Command {
+    let mut cmd = Command::new("valgrind");
+    cmd.args([
+        "--error-exitcode=1",
+        "--leak-check=full",
+        "--errors-for-leak-kinds=definite,indirect",
+        "--quiet",
+    ])
+    .arg(exe)
+    .args(cmd_args);
+    cmd
+}
+
+#[test]
+fn c_and_cpp_tests_are_clean_under_valgrind() {
+    let _serial = serial();
+    if !optional_tool("valgrind") {
+        return;
+    }
+    let env = env();
+    let canary = build(env, "leak_canary.c", "leak_canary", Link::Shared);
+    let reb = env.path("reb.safetensors").display().to_string();
+    let leaked = run(
+        &mut valgrind(&[reb.clone(), "leak".into()], &canary),
+        Duration::from_secs(300),
+    );
+    assert!(
+        !leaked.ok && leaked.stderr.contains("definitely lost"),
+        "valgrind did not catch a leaked fp_reb: {}",
+        leaked.text()
+    );
+    let clean = run(&mut valgrind(&[reb], &canary), Duration::from_secs(300));
+    assert!(clean.ok, "leak_canary under valgrind: {}", clean.text());
+
+    let reb_exe = build(env, "test_reb.c", "test_reb", Link::Shared);
+    let r = run_test_program(
+        &mut valgrind(&reb_args(env), &reb_exe),
+        "test_reb (valgrind)",
+        Duration::from_secs(600),
+    );
+    assert!(!r.stderr.contains("=="), "valgrind reported: {}", r.text());
+    let policy_exe = build(env, "test_policy.cpp", "test_policy", Link::Shared);
+    let r = run_test_program(
+        &mut valgrind(&policy_args(env), &policy_exe),
+        "test_policy (valgrind)",
+        Duration::from_secs(600),
+    );
+    assert!(!r.stderr.contains("=="), "valgrind reported: {}", r.text());
+}
+
+/// Splits pkg-config output into arguments.
+fn words(s: &str) -> Vec<String> {
+    s.split_whitespace().map(String::from).collect()
+}
+
+/// Installs the SDK (libraries as symlinks) into data/PREFIX; returns the prefix.
+fn install_sdk(env: &Env, prefix: &str) -> PathBuf {
+    let dir = env.path(prefix);
+    let _ = std::fs::remove_dir_all(&dir);
+    let profile = env
+        .lib_dir
+        .file_name()
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .to_string();
+    run_ok(
+        Command::new("bash")
+            .arg(env.root.join("scripts/install-c-sdk.sh"))
+            .arg(&dir)
+            .arg(&profile)
+            .env("CARGO_TARGET_DIR", &env.target_dir)
+            .env("FAILPATCH_INSTALL_SYMLINK", "1"),
+        Duration::from_secs(120),
+    );
+    for f in [
+        "include/failpatch.h",
+        "lib/libfailpatch.so",
+        "lib/libfailpatch.a",
+        "lib/pkgconfig/failpatch.pc",
+        "lib/cmake/failpatch/failpatchConfig.cmake",
+        "lib/cmake/failpatch/failpatchConfigVersion.cmake",
+    ] {
+        assert!(dir.join(f).exists(), "install-c-sdk.sh did not install {f}");
+    }
+    dir
+}
+
+#[test]
+fn pkg_config_files_give_working_flags() {
+    let _serial = serial();
+    if !optional_tool("pkg-config") {
+        return;
+    }
+    let env = env();
+    let pkg = |path: &Path, extra: &[String], what: &[&str]| -> String {
+        run_ok(
+            Command::new("pkg-config")
+                .env("PKG_CONFIG_PATH", path)
+                .args(extra)
+                .args(what)
+                .arg("failpatch"),
+            Duration::from_secs(60),
+        )
+        .stdout
+        .trim()
+        .to_string()
+    };
+    let check_and_build = |name: &str, cflags: &str, libs: &str, rpath: Option<&Path>| {
+        assert!(
+            libs.split_whitespace().any(|w| w == "-lfailpatch"),
+            "{libs}"
+        );
+        let include = cflags
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix("-I"))
+            .unwrap_or_else(|| panic!("no -I in {cflags:?}"));
+        let header = Path::new(include).join("failpatch.h");
+        assert_eq!(
+            std::fs::read(&header).unwrap_or_default(),
+            std::fs::read(env.root.join("include/failpatch.h")).unwrap(),
+            "{} is not include/failpatch.h",
+            header.display()
+        );
+        let exe = env.path(name);
+        let mut cmd = Command::new(compiler(Lang::C));
+        cmd.args(std_flags(Lang::C))
+            .args(words(cflags))
+            .arg(format!("-I{}", env.root.join("tests/c").display()));
+        cmd.arg(env.root.join("tests/c/test_reb.c"))
+            .arg("-o")
+            .arg(&exe)
+            .args(words(libs));
+        if let Some(dir) = rpath {
+            cmd.arg(format!("-Wl,-rpath,{}", dir.display()));
+        }
+        cmd.args(["-lpthread", "-lm"]);
+        run_ok(&mut cmd, Duration::from_secs(300));
+        run_test_program(
+            Command::new(&exe).args(reb_args(env)),
+            name,
+            Duration::from_secs(120),
+        );
+    };
+
+    // The in-tree file (relocatable through ${pcfiledir}), pointed at this profile.
+    let tree = env.root.join("pkgconfig");
+    let libdir = vec![format!(
+        "--define-variable=libdir={}",
+        env.lib_dir.display()
+    )];
+    assert_eq!(
+        pkg(&tree, &[], &["--modversion"]),
+        env!("CARGO_PKG_VERSION"),
+        "pkgconfig/failpatch.pc has a stale Version"
+    );
+    let cflags = pkg(&tree, &libdir, &["--cflags"]);
+    let libs = pkg(&tree, &libdir, &["--libs"]);
+    assert!(
+        libs.contains(&format!("-L{}", env.lib_dir.display())),
+        "{libs}"
+    );
+    let all = pkg(&tree, &libdir, &["--cflags", "--libs"]);
+    assert_eq!(words(&all).len(), words(&cflags).len() + words(&libs).len());
+    check_and_build("test_reb_pkgconfig", &cflags, &libs, None);
+    let private = pkg(&tree, &libdir, &["--static", "--libs"]);
+    assert!(
+        private.contains("-lpthread") && private.contains("-ldl"),
+        "{private}"
+    );
+
+    // The installed file (scripts/install-c-sdk.sh).
+    let prefix = install_sdk(env, "sdk-pkgconfig");
+    let pc_dir = prefix.join("lib/pkgconfig");
+    assert_eq!(
+        pkg(&pc_dir, &[], &["--modversion"]),
+        env!("CARGO_PKG_VERSION")
+    );
+    let cflags = pkg(&pc_dir, &[], &["--cflags"]);
+    let libs = pkg(&pc_dir, &[], &["--libs"]);
+    check_and_build(
+        "test_reb_installed",
+        &cflags,
+        &libs,
+        Some(&prefix.join("lib")),
+    );
+}
+
+fn cmake_build(env: &Env, source: &Path, build: &str, defs: &[String]) -> PathBuf {
+    let dir = env.path(build);
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut configure = Command::new("cmake");
+    configure
+        .arg("-S")
+        .arg(source)
+        .arg("-B")
+        .arg(&dir)
+        .args(defs)
+        .env_remove("FAILPATCH_ROOT")
+        .env_remove("FAILPATCH_LIB_DIR");
+    let r = run_ok(&mut configure, Duration::from_secs(300));
+    assert!(
+        r.stdout.contains("Found failpatch:"),
+        "find_package(failpatch) did not report: {}",
+        r.text()
+    );
+    let r = run_ok(
+        Command::new("cmake")
+            .arg("--build")
+            .arg(&dir)
+            .args(["--parallel", "2"]),
+        Duration::from_secs(600),
+    );
+    eprintln!(
+        "c_abi: cmake build of {} ({:.1} s)",
+        source.display(),
+        r.secs
+    );
+    dir
+}
+
+/// `deadline: misses=M holds=H errors=E` and `chunks N` of cpp_controller's report.
+struct Report {
+    misses: u64,
+    holds: u64,
+    errors: u64,
+    chunks: u64,
+    routes_lines: usize,
+    worst_inference_ms: f64,
+}
+
+fn parse_report(out: &str) -> Report {
+    let field = |line: &str, key: &str| -> u64 {
+        line.split_whitespace()
+            .find_map(|w| w.strip_prefix(key))
+            .and_then(|v| v.trim_matches(',').parse().ok())
+            .unwrap_or_else(|| panic!("no {key} in {line:?}"))
+    };
+    let deadline = out
+        .lines()
+        .find(|l| l.starts_with("deadline:"))
+        .unwrap_or_else(|| panic!("no deadline line in:\n{out}"));
+    let ticks = out
+        .lines()
+        .find(|l| l.starts_with("ticks "))
+        .unwrap_or_else(|| panic!("no ticks line in:\n{out}"));
+    let chunks = ticks
+        .split(", ")
+        .find_map(|p| p.strip_prefix("chunks "))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no chunks in {ticks:?}"));
+    let worst_inference_ms = out
+        .lines()
+        .find_map(|l| l.strip_prefix("inference: worst "))
+        .and_then(|l| l.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no worst inference in:\n{out}"));
+    Report {
+        worst_inference_ms,
+        misses: field(deadline, "misses="),
+        holds: field(deadline, "holds="),
+        errors: field(deadline, "errors="),
+        chunks,
+        routes_lines: out.lines().filter(|l| l.contains(": routes [")).count(),
+    }
+}
+
+#[test]
+fn cmake_packages_build_the_example_and_the_c_tests() {
+    let _serial = serial();
+    if !optional_tool("cmake") {
+        return;
+    }
+    let env = env();
+    // The source tree: failpatch_DIR=cmake/, the library of this test's profile.
+    let defs = vec![
+        format!("-Dfailpatch_DIR={}", env.root.join("cmake").display()),
+        format!("-DFAILPATCH_LIB_DIR={}", env.lib_dir.display()),
+    ];
+    let example = cmake_build(
+        env,
+        &env.root.join("examples/cpp_controller"),
+        "cmake-example",
+        &defs,
+    );
+    let r = run_ok(
+        Command::new(example.join("cpp_controller"))
+            .arg(env.path("small"))
+            .arg(env.path("reb_policy.safetensors"))
+            .arg("1"),
+        Duration::from_secs(120),
+    );
+    let report = parse_report(&r.stdout);
+    assert_eq!(report.errors, 0, "{}", r.text());
+    assert!(
+        report.chunks >= 2 && report.routes_lines >= 2,
+        "{}",
+        r.text()
+    );
+    eprint!("{}", r.stdout);
+
+    // The C tests through failpatch::failpatch and failpatch::failpatch_static.
+    let tests = cmake_build(env, &env.root.join("tests/c"), "cmake-tests", &defs);
+    for exe in ["test_reb", "test_reb_static"] {
+        run_test_program(
+            Command::new(tests.join(exe)).args(reb_args(env)),
+            &format!("{exe} (CMake)"),
+            Duration::from_secs(120),
+        );
+    }
+    let _ = std::fs::remove_dir_all(&tests);
+
+    // An install prefix found through CMAKE_PREFIX_PATH, with a version request.
+    let prefix = install_sdk(env, "sdk-cmake");
+    let example = cmake_build(
+        env,
+        &env.root.join("examples/cpp_controller"),
+        "cmake-example-installed",
+        &[format!("-DCMAKE_PREFIX_PATH={}", prefix.display())],
+    );
+    let r = run_ok(
+        Command::new(example.join("cpp_controller"))
+            .arg(env.path("small"))
+            .arg("-")
+            .arg("0.5"),
+        Duration::from_secs(120),
+    );
+    assert_eq!(parse_report(&r.stdout).errors, 0, "{}", r.text());
+    // A wrong version is refused by failpatchConfigVersion.cmake.
+    let probe = env.path("cmake-version-probe");
+    std::fs::create_dir_all(&probe).unwrap();
+    std::fs::write(
+        probe.join("CMakeLists.txt"),
+        "cmake_minimum_required(VERSION 3.16)\nproject(p LANGUAGES NONE)\n\
+         find_package(failpatch 99.0 CONFIG REQUIRED)\n",
+    )
+    .unwrap();
+    let refused = run(
+        Command::new("cmake")
+            .arg("-S")
+            .arg(&probe)
+            .arg("-B")
+            .arg(probe.join("build"))
+            .arg(format!(
+                "-Dfailpatch_DIR={}",
+                env.root.join("cmake").display()
+            )),
+        Duration::from_secs(120),
+    );
+    assert!(
+        !refused.ok && refused.stderr.contains("99.0"),
+        "find_package(failpatch 99.0) should fail: {}",
+        refused.text()
+    );
+}
+
+#[test]
+fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
+    let _serial = serial();
+    let env = env();
+    // The release library: in the debug one, an inference of the pi0.5-shaped policy
+    // whose steps take expert routes costs about the 200 ms lead (see the module doc).
+    let release = env.target_dir.join("release");
+    cargo_build(&env.root, &env.target_dir, &release, &["--lib"]);
+    let lib = release.join("libfailpatch.so");
+    assert!(
+        lib.is_file(),
+        "{} is missing: run `cargo build --release -p failpatch --lib`",
+        lib.display()
+    );
+    cli_ok(env, &["export-test-policy"], &[], "pi05");
+    cli_ok(
+        env,
+        &["init-reb", "--seed", "1"],
+        &[],
+        "reb1024.safetensors",
+    );
+
+    let exe = env.path("cpp_controller");
+    let mut cmd = Command::new(compiler(Lang::Cxx));
+    cmd.args([
+        "-std=c++17",
+        "-O2",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-pedantic",
+    ])
+    .arg(format!("-I{}", env.root.join("include").display()));
+    cmd.arg(env.root.join("examples/cpp_controller/main.cpp"))
+        .arg("-o")
+        .arg(&exe)
+        .arg(format!("-L{}", release.display()))
+        .arg(format!("-Wl,-rpath,{}", release.display()))
+        .args(["-lfailpatch", "-lpthread"]);
+    run_ok(&mut cmd, Duration::from_secs(300));
+
+    let r = run_ok(
+        Command::new(&exe)
+            .arg(env.path("pi05"))
+            .arg(env.path("reb1024.safetensors"))
+            .arg("3"),
+        Duration::from_secs(120),
+    );
+    eprint!("{}", r.stdout);
+    let report = parse_report(&r.stdout);
+    assert_eq!(report.errors, 0, "{}", r.text());
+    assert!(report.chunks >= 3, "{}", r.text());
+    assert_eq!(report.routes_lines as u64, report.chunks, "{}", r.text());
+    // The 50-step chunk is the buffer: the robot never has to hold an action.
+    assert_eq!(report.holds, 0, "held actions: {}", r.text());
+    // A miss is the controller's correct answer to an inference longer than the lead
+    // (10 ticks = 200 ms). On a quiet machine the release inference takes well under
+    // that, so there must be none; on a shared machine whose cores are busy (e.g. with
+    // compilers) a chunk can take longer, and then only the counting is checked.
+    // FAILPATCH_STRICT_DEADLINE=1 demands zero misses regardless.
+    let budget_ms = 200.0;
+    let strict = std::env::var_os("FAILPATCH_STRICT_DEADLINE").is_some();
+    if strict || report.worst_inference_ms < 0.8 * budget_ms {
+        assert_eq!(report.misses, 0, "deadline misses: {}", r.text());
+    } else {
+        eprintln!(
+            "c_abi: WARNING: the worst inference took {:.1} ms of the {budget_ms} ms lead \
+             (is the machine busy?): {} deadline misses not held against the controller",
+            report.worst_inference_ms, report.misses
+        );
+        assert!(
+            report.misses < report.chunks,
+            "a miss for every chunk: {}",
+            r.text()
+        );
+    }
+    let _ = std::fs::remove_file(env.path("reb1024.safetensors"));
+}
