@@ -4,8 +4,9 @@
 //! never waits on inference and does not allocate. Inference of the next chunk starts
 //! `lead` ticks before the boundary (from the latest observation pushed) on a worker
 //! thread that owns the policy and the patcher. At step `n_exec` the controller switches
-//! to the new chunk if it is ready, starting at the index that corresponds to the time
-//! elapsed since its observation; if it is late it keeps executing the current chunk
+//! to the new chunk if it is ready and executes it from its first step (so the robot
+//! runs steps 0..n_exec of every chunk; the chunk's observation is `lead` ticks older
+//! than its first executed step); if it is late it keeps executing the current chunk
 //! (the 50-step chunk is the buffer) and counts one deadline miss; if the buffer runs
 //! out it holds the last action and says so in the tick status.
 
@@ -277,7 +278,6 @@ impl Controller {
             Ok(reply) => {
                 self.free.push(reply.observation);
                 self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
-                let elapsed = self.since_request.take().unwrap_or(0);
                 match reply.result {
                     Ok((actions, routes)) => {
                         for (slot, &r) in self.stats.last_routes.iter_mut().zip(&routes) {
@@ -289,12 +289,12 @@ impl Controller {
                                 *c += 1;
                             }
                         }
-                        // The new chunk's step 0 is the observation's time.
-                        self.since_request = Some(elapsed);
                         Some(actions)
                     }
                     Err(_) => {
+                        // Keep executing what we have; the next tick may request again.
                         self.stats.errors += 1;
+                        self.since_request = None;
                         None
                     }
                 }
@@ -303,24 +303,25 @@ impl Controller {
         }
     }
 
-    /// Switches to `actions`, at the index that corresponds to the ticks elapsed since
-    /// its observation; with `blend`, overlapping rows are averaged with the old chunk.
+    /// Switches to `actions`: its first step is executed now (the chunk's steps
+    /// 0..n_exec are what the robot executes, as in the paper's deployment loop); with
+    /// `blend`, rows that overlap the old chunk's remaining rows are averaged.
     fn switch(&mut self, actions: Vec<f32>) {
         let h = self.horizon;
         let r = self.robot_dims;
-        let elapsed = self.since_request.take().unwrap_or(0).min(h - 1);
+        self.since_request = None;
         self.scratch.copy_from_slice(&actions);
         if self.blend && self.has_current {
-            let overlap = (h - self.step.min(h)).min(h - elapsed);
+            let overlap = h - self.step.min(h);
             for k in 0..overlap {
-                let (new, old) = ((elapsed + k) * r, (self.step + k) * r);
+                let (new, old) = (k * r, (self.step + k) * r);
                 for c in 0..r {
                     self.scratch[new + c] = 0.5 * (self.scratch[new + c] + self.current[old + c]);
                 }
             }
         }
         std::mem::swap(&mut self.current, &mut self.scratch);
-        self.step = elapsed;
+        self.step = 0;
         self.has_current = true;
         self.miss_counted = false;
         self.stats.chunks += 1;

@@ -80,9 +80,11 @@ fn ticks_follow_the_chunks_and_replan_on_time() {
         .infer(&observation, Noise::Seed(10), None)
         .unwrap();
     let matches_a_row = |a: &[f32], chunk: &[f32]| chunk.chunks_exact(6).any(|row| row == a);
-    assert!(
-        matches_a_row(&action, &first.actions),
-        "the first action comes from chunk 0"
+    assert!(matches_a_row(&action, &first.actions));
+    assert_eq!(
+        &action[..],
+        &first.actions[..6],
+        "a chunk is executed from its first step"
     );
     let mut statuses = Vec::new();
     for _ in 0..120 {
