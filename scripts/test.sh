@@ -4,11 +4,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# System packages: a C/C++ toolchain for the C ABI tests, libclang for iceoryx2's bindgen.
+# System packages: a C/C++ toolchain and Python 3 (with venv) for the tests.
 need_apt=()
 command -v gcc >/dev/null || need_apt+=(gcc)
 command -v g++ >/dev/null || need_apt+=(g++)
-command -v python3 >/dev/null || need_apt+=(python3 python3-venv)
+{ command -v python3 >/dev/null && python3 -c 'import venv, ensurepip' 2>/dev/null; } || need_apt+=(python3 python3-venv)
 # tests/c_abi.rs: the CMake package, the pkg-config file, and memcheck of the C tests.
 command -v cmake >/dev/null || need_apt+=(cmake)
 command -v pkg-config >/dev/null || need_apt+=(pkg-config)
