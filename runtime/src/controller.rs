@@ -118,8 +118,8 @@ pub struct Controller {
     /// Index of the next action in `current`.
     step: usize,
     last_action: Vec<f32>,
-    /// Ticks since the pending request was sent.
-    since_request: Option<usize>,
+    /// An inference request is outstanding (sent, its chunk not yet switched to).
+    requested: bool,
     miss_counted: bool,
     /// The newest observation, waiting to be sent.
     latest: Option<Observation>,
@@ -168,17 +168,13 @@ impl Controller {
             .name("failpatch-inference".into())
             .spawn(move || worker_loop(policy, patcher, requests, replies, recycled))
             .map_err(|e| ControllerError::Thread(e.to_string()))?;
-        let template = Observation {
-            tensors: m
-                .observation
-                .iter()
-                .map(|spec| crate::policy::InputTensor {
-                    name: spec.name.clone(),
-                    shape: spec.shape.clone(),
-                    data: zeros(spec),
-                })
-                .collect(),
-        };
+        // Zeros with every mask valid: a usable observation until the caller pushes one.
+        let mut template = Observation::zeros(&m.observation);
+        for t in &mut template.tensors {
+            if let crate::policy::TensorData::Bool(v) = &mut t.data {
+                v.fill(true);
+            }
+        }
         Ok(Self {
             horizon: m.horizon,
             robot_dims,
@@ -192,7 +188,7 @@ impl Controller {
             has_current: false,
             step: 0,
             last_action: vec![0.0; robot_dims],
-            since_request: None,
+            requested: false,
             miss_counted: false,
             latest: None,
             free: {
@@ -250,7 +246,7 @@ impl Controller {
             }
         }
         self.latest = Some(buffer);
-        if !self.has_current && self.since_request.is_none() {
+        if !self.has_current && !self.requested {
             self.request();
         }
         Ok(())
@@ -265,7 +261,7 @@ impl Controller {
             .seed
             .wrapping_add(self.stats.chunks + self.stats.errors);
         match tx.try_send(Request { observation, seed }) {
-            Ok(()) => self.since_request = Some(0),
+            Ok(()) => self.requested = true,
             Err(TrySendError::Full(r)) | Err(TrySendError::Disconnected(r)) => {
                 self.latest = Some(r.observation)
             }
@@ -294,7 +290,7 @@ impl Controller {
                     Err(_) => {
                         // Keep executing what we have; the next tick may request again.
                         self.stats.errors += 1;
-                        self.since_request = None;
+                        self.requested = false;
                         None
                     }
                 }
@@ -309,7 +305,7 @@ impl Controller {
     fn switch(&mut self, actions: Vec<f32>) {
         let h = self.horizon;
         let r = self.robot_dims;
-        self.since_request = None;
+        self.requested = false;
         self.scratch.copy_from_slice(&actions);
         if self.blend && self.has_current {
             let overlap = h - self.step.min(h);
@@ -332,9 +328,6 @@ impl Controller {
     /// from. Never blocks on inference.
     pub fn tick(&mut self, action: &mut [f32]) -> TickStatus {
         self.stats.ticks += 1;
-        if let Some(n) = self.since_request.as_mut() {
-            *n += 1;
-        }
         let ready = self.receive();
         if let Some(actions) = ready {
             if !self.has_current || self.step >= self.n_exec {
@@ -355,10 +348,7 @@ impl Controller {
             return TickStatus::NotReady;
         }
         // Start the next inference `lead` ticks before the boundary.
-        if self.step + self.lead >= self.n_exec
-            && self.since_request.is_none()
-            && self.pending.is_none()
-        {
+        if self.step + self.lead >= self.n_exec && !self.requested && self.pending.is_none() {
             self.request();
         }
         let r = self.robot_dims;
@@ -383,18 +373,6 @@ impl Drop for Controller {
         if let Some(worker) = self.worker.take() {
             let _ = worker.join();
         }
-    }
-}
-
-fn zeros(spec: &crate::policy::InputSpec) -> crate::policy::TensorData {
-    use crate::policy::{ElemType, TensorData};
-    let n = spec.len();
-    match spec.dtype {
-        ElemType::F32 => TensorData::F32(vec![0.0; n]),
-        ElemType::F16 => TensorData::F16(vec![0; n]),
-        ElemType::I64 => TensorData::I64(vec![0; n]),
-        ElemType::I32 => TensorData::I32(vec![0; n]),
-        ElemType::Bool => TensorData::Bool(vec![true; n]),
     }
 }
 

@@ -13,7 +13,7 @@
 
 use crate::backend::BackendKind;
 use crate::controller::{Controller, ControllerOptions, TickStatus};
-use crate::policy::{ElemType, InputTensor, Noise, Observation, Policy, PolicyError, TensorData};
+use crate::policy::{ElemType, Noise, Observation, Policy, PolicyError, TensorData};
 use crate::reb::{LoadError, PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
@@ -698,27 +698,6 @@ unsafe fn read_inputs(
     Ok(())
 }
 
-fn template(policy: &Policy) -> Observation {
-    Observation {
-        tensors: policy
-            .manifest()
-            .observation
-            .iter()
-            .map(|s| InputTensor {
-                name: s.name.clone(),
-                shape: s.shape.clone(),
-                data: match s.dtype {
-                    ElemType::F32 => TensorData::F32(vec![0.0; s.len()]),
-                    ElemType::F16 => TensorData::F16(vec![0; s.len()]),
-                    ElemType::I64 => TensorData::I64(vec![0; s.len()]),
-                    ElemType::I32 => TensorData::I32(vec![0; s.len()]),
-                    ElemType::Bool => TensorData::Bool(vec![false; s.len()]),
-                },
-            })
-            .collect(),
-    }
-}
-
 /// Produces one chunk. `noise` (`H * A` floats) may be NULL to draw N(0, I) from `seed`.
 /// `patcher` may be NULL to run the base policy. Writes `H * robot_dims` actions to
 /// `actions_out` and, when `routes_out` is not NULL, `N` routes.
@@ -755,7 +734,7 @@ pub unsafe extern "C" fn fp_policy_infer(
                 format!("routes_len is {routes_len}, expected N = {steps}"),
             );
         }
-        let mut observation = template(&p.policy);
+        let mut observation = Observation::zeros(&p.policy.manifest().observation);
         if let Err(s) = unsafe { read_inputs(inputs, num_inputs, &mut observation) } {
             return s;
         }

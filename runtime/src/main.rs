@@ -482,7 +482,7 @@ fn export_test_policy(
     small: bool,
 ) -> Result<(), String> {
     let mut options = if small {
-        small_test_policy()
+        TestPolicyOptions::small()
     } else {
         TestPolicyOptions::default()
     };
@@ -496,25 +496,6 @@ fn export_test_policy(
     write_test_policy(out, &options).map_err(|e| e.to_string())?;
     println!("wrote {}", out.display());
     Ok(())
-}
-
-/// Small shapes for quick checks (TEST_POLICY.md's parameters, scaled down).
-fn small_test_policy() -> TestPolicyOptions {
-    TestPolicyOptions {
-        horizon: 8,
-        action_dim: 6,
-        hidden_dim: 64,
-        num_steps: 4,
-        width: 32,
-        heads: 2,
-        image: 32,
-        patch: 8,
-        lang: 5,
-        vocab: 256,
-        mlp: 32,
-        time: 16,
-        ..TestPolicyOptions::default()
-    }
 }
 
 /// A seeded observation that follows the manifest: images in [-1, 1], all masks true

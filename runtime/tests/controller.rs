@@ -9,21 +9,7 @@ use failpatch::policy::{Noise, Policy, TensorData};
 use std::time::{Duration, Instant};
 
 fn small_policy(dir: &std::path::Path) -> Policy {
-    let options = TestPolicyOptions {
-        horizon: 8,
-        action_dim: 6,
-        hidden_dim: 64,
-        num_steps: 4,
-        width: 32,
-        heads: 2,
-        image: 32,
-        patch: 8,
-        lang: 5,
-        vocab: 256,
-        mlp: 32,
-        time: 16,
-        ..TestPolicyOptions::default()
-    };
+    let options = TestPolicyOptions::small();
     write_test_policy(dir, &options).unwrap();
     Policy::load(dir, BackendKind::Tract).unwrap()
 }

@@ -37,21 +37,7 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn ticks_and_pushes_allocate_nothing_on_the_control_thread() {
     let dir = tempfile::tempdir().unwrap();
-    let options = TestPolicyOptions {
-        horizon: 8,
-        action_dim: 6,
-        hidden_dim: 64,
-        num_steps: 4,
-        width: 32,
-        heads: 2,
-        image: 32,
-        patch: 8,
-        lang: 5,
-        vocab: 256,
-        mlp: 32,
-        time: 16,
-        ..TestPolicyOptions::default()
-    };
+    let options = TestPolicyOptions::small();
     write_test_policy(dir.path(), &options).unwrap();
     let policy = Policy::load(dir.path(), BackendKind::Tract).unwrap();
     let options = ControllerOptions {

@@ -345,21 +345,7 @@ fn analytic_config() -> String {
 
 /// The small generated pi0.5-shaped test policy (the shapes of tests/controller.rs).
 fn write_small_test_policy(dir: &Path) {
-    let options = TestPolicyOptions {
-        horizon: 8,
-        action_dim: 6,
-        hidden_dim: 64,
-        num_steps: 4,
-        width: 32,
-        heads: 2,
-        image: 32,
-        patch: 8,
-        lang: 5,
-        vocab: 256,
-        mlp: 32,
-        time: 16,
-        ..TestPolicyOptions::default()
-    };
+    let options = TestPolicyOptions::small();
     write_test_policy(dir, &options).unwrap();
 }
 

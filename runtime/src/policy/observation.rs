@@ -104,6 +104,25 @@ pub enum ObservationError {
 }
 
 impl Observation {
+    /// An observation shaped like `specs`, filled with zeros (`false` for booleans).
+    pub fn zeros(specs: &[InputSpec]) -> Self {
+        let tensors = specs
+            .iter()
+            .map(|s| InputTensor {
+                name: s.name.clone(),
+                shape: s.shape.clone(),
+                data: match s.dtype {
+                    ElemType::F32 => TensorData::F32(vec![0.0; s.len()]),
+                    ElemType::F16 => TensorData::F16(vec![0; s.len()]),
+                    ElemType::I64 => TensorData::I64(vec![0; s.len()]),
+                    ElemType::I32 => TensorData::I32(vec![0; s.len()]),
+                    ElemType::Bool => TensorData::Bool(vec![false; s.len()]),
+                },
+            })
+            .collect();
+        Self { tensors }
+    }
+
     /// Reads the tensors `specs` names from a safetensors file (dtypes must match:
     /// F32, F16, I64, I32, BOOL).
     pub fn load(path: &Path, specs: &[InputSpec]) -> Result<Self, ObservationError> {

@@ -51,6 +51,27 @@ pub struct TestPolicyOptions {
     pub variant: TestPolicyVariant,
 }
 
+impl TestPolicyOptions {
+    /// Small shapes for quick checks (H = 8, A = 6, d = 64, N = 4, 32x32 image).
+    pub fn small() -> Self {
+        Self {
+            horizon: 8,
+            action_dim: 6,
+            hidden_dim: 64,
+            num_steps: 4,
+            width: 32,
+            heads: 2,
+            image: 32,
+            patch: 8,
+            lang: 5,
+            vocab: 256,
+            mlp: 32,
+            time: 16,
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for TestPolicyOptions {
     fn default() -> Self {
         Self {
