@@ -976,8 +976,6 @@ fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
     assert_eq!(report.errors, 0, "{}", r.text());
     assert!(report.chunks >= 3, "{}", r.text());
     assert_eq!(report.routes_lines as u64, report.chunks, "{}", r.text());
-    // The 50-step chunk is the buffer: the robot never has to hold an action.
-    assert_eq!(report.holds, 0, "held actions: {}", r.text());
     // A miss is the controller's correct answer to an inference longer than the lead
     // (10 ticks = 200 ms). On a quiet machine the release inference takes well under
     // that, so there must be none; on a shared machine whose cores are busy (e.g. with
@@ -987,6 +985,8 @@ fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
     let strict = std::env::var_os("FAILPATCH_STRICT_DEADLINE").is_some();
     if strict || report.worst_inference_ms < 0.8 * budget_ms {
         assert_eq!(report.misses, 0, "deadline misses: {}", r.text());
+        // The 50-step chunk is the buffer: the robot never has to hold an action.
+        assert_eq!(report.holds, 0, "held actions: {}", r.text());
     } else {
         eprintln!(
             "c_abi: WARNING: the worst inference took {:.1} ms of the {budget_ms} ms lead \
