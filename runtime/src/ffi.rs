@@ -49,6 +49,30 @@ pub enum fp_status {
     FP_STATUS_UNAVAILABLE = 10,
 }
 
+impl fp_status {
+    /// The status with this numeric value (as carried in a `PatchResponse`); an unknown
+    /// value reads as `FP_STATUS_INVALID_FORMAT` (a response this build cannot interpret).
+    pub fn from_code(code: i32) -> fp_status {
+        use fp_status::*;
+        [
+            FP_STATUS_OK,
+            FP_STATUS_NULL_POINTER,
+            FP_STATUS_INVALID_ARGUMENT,
+            FP_STATUS_IO,
+            FP_STATUS_INVALID_FORMAT,
+            FP_STATUS_SHAPE_MISMATCH,
+            FP_STATUS_NON_FINITE,
+            FP_STATUS_BACKEND,
+            FP_STATUS_TIMEOUT,
+            FP_STATUS_PANIC,
+            FP_STATUS_UNAVAILABLE,
+        ]
+        .into_iter()
+        .find(|s| *s as i32 == code)
+        .unwrap_or(FP_STATUS_INVALID_FORMAT)
+    }
+}
+
 /// Dimensions of a REB.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default)]
@@ -309,7 +333,7 @@ fn load_status(e: &LoadError) -> fp_status {
     }
 }
 
-fn patch_status(e: &PatchError) -> fp_status {
+pub(crate) fn patch_status(e: &PatchError) -> fp_status {
     match e {
         PatchError::NonFiniteHidden { .. } | PatchError::HiddenOverflow => {
             fp_status::FP_STATUS_NON_FINITE

@@ -12,6 +12,7 @@ pub mod kernels;
 pub mod latency;
 pub mod policy;
 pub mod reb;
+pub mod shm;
 pub mod tensor_file;
 
 pub use reb::{

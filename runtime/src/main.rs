@@ -9,6 +9,7 @@ use failpatch::latency::LatencySummary;
 use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
 use failpatch::reb::{InitOptions, WeightDtype};
+use failpatch::shm::{ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
 use std::path::{Path, PathBuf};
@@ -90,29 +91,18 @@ enum Command {
         reb: Option<PathBuf>,
     },
     /// Run the frozen policy for one chunk (optionally patched by a REB).
-    Run {
-        /// The policy directory (policy.json, step.onnx, ...).
+    Run(RunArgs),
+    /// Serve Top-1 patches over iceoryx2 shared memory (contract 3) until SIGINT/SIGTERM.
+    Sidecar {
+        /// The REB (safetensors, failpatch-reb v1).
         #[arg(long)]
-        policy: PathBuf,
-        /// A REB to patch every denoising step with (Top-1); without it the base policy runs.
-        #[arg(long)]
-        reb: Option<PathBuf>,
-        /// Observation tensors by name (safetensors).
-        #[arg(long)]
-        obs: PathBuf,
-        /// `noise` f32 [1,H,A] (safetensors); without it, N(0, I) from --seed.
-        #[arg(long)]
-        noise: Option<PathBuf>,
-        /// Seed of the noise when --noise is not given.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// The engine that runs the graphs: tract, ort, or plugin:PATH[?config] (a
-        /// policy-backend shared library, contract 5).
-        #[arg(long, default_value = "tract")]
-        backend: String,
-        /// Output safetensors: `actions`, `actions_normalized`, `routes`.
-        #[arg(long)]
-        out: PathBuf,
+        reb: PathBuf,
+        /// Patch service name; the event services append /request-ready, /response-ready.
+        #[arg(long, default_value = failpatch::shm::wire::DEFAULT_PATCH_SERVICE)]
+        service: String,
+        /// Largest rows per request (the chunk length H).
+        #[arg(long, default_value_t = 50)]
+        max_rows: usize,
     },
     /// Write a valid random REB.
     InitReb {
@@ -141,6 +131,37 @@ enum Command {
         #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
         dtype: DtypeArg,
     },
+}
+
+/// Arguments of `failpatch run`.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// The policy directory (policy.json, step.onnx, ...).
+    #[arg(long)]
+    policy: PathBuf,
+    /// A REB to patch every denoising step with (Top-1); without it the base policy runs.
+    #[arg(long)]
+    reb: Option<PathBuf>,
+    /// Observation tensors by name (safetensors).
+    #[arg(long)]
+    obs: PathBuf,
+    /// `noise` f32 [1,H,A] (safetensors); without it, N(0, I) from --seed.
+    #[arg(long)]
+    noise: Option<PathBuf>,
+    /// Seed of the noise when --noise is not given.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The engine that runs the graphs: tract, ort, or plugin:PATH[?config] (a
+    /// policy-backend shared library, contract 5).
+    #[arg(long, default_value = "tract")]
+    backend: String,
+    /// Output safetensors: `actions`, `actions_normalized`, `routes`.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also publish the chunk on this action-chunk service (contract 3), e.g.
+    /// failpatch/actions.
+    #[arg(long)]
+    publish: Option<String>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -205,23 +226,12 @@ fn main() -> ExitCode {
             small,
         } => export_test_policy(&out, variant, seed, small),
         Command::Inspect { file } => inspect(&file),
-        Command::Run {
-            policy,
+        Command::Run(args) => run(&args),
+        Command::Sidecar {
             reb,
-            obs,
-            noise,
-            seed,
-            backend,
-            out,
-        } => run(
-            &policy,
-            reb.as_deref(),
-            &obs,
-            noise.as_deref(),
-            seed,
-            &backend,
-            &out,
-        ),
+            service,
+            max_rows,
+        } => sidecar(&reb, &service, max_rows),
         Command::Bench {
             scenario,
             iters,
@@ -277,15 +287,72 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(
-    policy_dir: &Path,
-    reb: Option<&Path>,
-    obs: &Path,
-    noise: Option<&Path>,
-    seed: u64,
-    backend: &str,
-    out: &Path,
-) -> Result<(), String> {
+/// Routes per step as the `ActionChunk` header carries them (255 past the last step).
+fn routes_u8(routes: &[u32]) -> [u8; 16] {
+    let mut out = [u8::MAX; 16];
+    for (o, &r) in out.iter_mut().zip(routes) {
+        *o = u8::try_from(r).unwrap_or(u8::MAX);
+    }
+    out
+}
+
+/// `failpatch sidecar`: serves patches until SIGINT/SIGTERM.
+fn sidecar(reb_path: &Path, service: &str, max_rows: usize) -> Result<(), String> {
+    init_logging();
+    let reb = Arc::new(Reb::load(reb_path).map_err(|e| format!("{}: {e}", reb_path.display()))?);
+    let dims = reb.dims();
+    let mut sidecar = Sidecar::new(
+        reb,
+        SidecarOptions {
+            service: service.to_string(),
+            max_rows,
+            handle_signals: true,
+        },
+    )
+    .map_err(|e| e.to_string())?;
+    let [patch, request_ready, response_ready] = sidecar.service_names();
+    tracing::info!(
+        reb = %reb_path.display(),
+        hidden_dim = dims.hidden_dim,
+        experts = dims.num_experts,
+        action_dim = dims.action_dim,
+        max_rows,
+        "sidecar ready: patch service {patch:?}, events {request_ready:?} and {response_ready:?}"
+    );
+    let stats = sidecar.run().map_err(|e| e.to_string())?;
+    tracing::info!(
+        served = stats.served,
+        rejected = stats.rejected,
+        undeliverable = stats.undeliverable,
+        "sidecar stopped"
+    );
+    Ok(())
+}
+
+/// Logs to stderr; RUST_LOG overrides the default `info`. iceoryx2's own log is kept to
+/// warnings of real faults (IOX2_LOG_LEVEL overrides).
+fn init_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .try_init();
+}
+
+fn run(args: &RunArgs) -> Result<(), String> {
+    let (policy_dir, reb, obs, noise, seed, backend, out, publish) = (
+        args.policy.as_path(),
+        args.reb.as_deref(),
+        args.obs.as_path(),
+        args.noise.as_deref(),
+        args.seed,
+        args.backend.as_str(),
+        args.out.as_path(),
+        args.publish.as_deref(),
+    );
     let mut policy = load_policy(policy_dir, backend)?;
     let m = policy.manifest().clone();
     let observation = Observation::load(obs, &m.observation).map_err(|e| e.to_string())?;
@@ -316,9 +383,25 @@ fn run(
         Some(values) => Noise::Given(values),
         None => Noise::Seed(seed),
     };
+    let t_obs_ns = failpatch::shm::monotonic_ns();
     let chunk = policy
         .infer(&observation, noise, patcher.as_mut())
         .map_err(|e| e.to_string())?;
+    if let Some(service) = publish {
+        let mut publisher = ChunkPublisher::open(service, m.horizon, chunk.robot_dims)
+            .map_err(|e| e.to_string())?;
+        let meta = PublishedChunk {
+            n_exec: m.horizon as u32,
+            routes: routes_u8(&chunk.routes),
+            t_obs_ns,
+            t_ready_ns: failpatch::shm::monotonic_ns(),
+            ..PublishedChunk::default()
+        };
+        let seq = publisher
+            .publish(&meta, &chunk.actions)
+            .map_err(|e| e.to_string())?;
+        println!("published chunk seq {seq} on {service}");
+    }
     let routes: Vec<i64> = chunk.routes.iter().map(|&r| r as i64).collect();
     tensor_file::write(
         out,

@@ -1,0 +1,264 @@
+//! A patch-service client with a deadline (contract 3), behind `fp_shm_client_*`.
+//!
+//! One request at a time: Z is written into a loaned request, the client notifies
+//! `<service>/request-ready`, then sleeps on `<service>/response-ready` until its response
+//! arrives or the deadline passes. On a miss nothing is written and the caller keeps its
+//! own unpatched `action_out_proj` result. A sidecar that dies and comes back is picked up
+//! again on the next request (iceoryx2 connects ports on every send).
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+
+use super::wire::{PatchRequest, PatchResponse, FLAG_RETURN_HIDDEN, WIRE_VERSION};
+use super::{ipc_error, ShmError};
+use crate::reb::MAX_ROUTES;
+
+/// What the sidecar reported for one answered request.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ShmPatch {
+    /// The request's sequence number.
+    pub seq: u64,
+    /// The route applied: 0 = Null, r >= 1 = expert r.
+    pub route: u32,
+    /// Valid entries of `probs`.
+    pub num_routes: u32,
+    /// Router probabilities p_0..p_K.
+    pub probs: [f32; MAX_ROUTES],
+    /// Width of each row of v.
+    pub action_dim: usize,
+    /// The sidecar's compute time (validation + patch), ns.
+    pub compute_ns: u32,
+}
+
+type PatchClient = Client<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
+
+/// A connection to one patch service; one thread at a time.
+pub struct ShmClient {
+    // Field order is drop order: ports before the node that owns them.
+    client: PatchClient,
+    request_ready: Notifier<ipc::Service>,
+    response_ready: Listener<ipc::Service>,
+    service: String,
+    max_rows: usize,
+    dim: usize,
+    seq: u64,
+    _node: Node<ipc::Service>,
+}
+
+impl ShmClient {
+    /// Opens the patch service `service` for requests of up to `max_rows` rows of `dim`
+    /// values. Fails with [`ShmError::Unavailable`] when no sidecar has created it.
+    pub fn open(service: &str, max_rows: usize, dim: usize) -> Result<Self, ShmError> {
+        if max_rows == 0 || dim == 0 {
+            return Err(ShmError::InvalidArgument(format!(
+                "max_rows ({max_rows}) and dim ({dim}) must be at least 1"
+            )));
+        }
+        let node = super::create_node("failpatch-client", false)?;
+        let names = super::service_names(service)?;
+        let patch = node
+            .service_builder(&names.patch)
+            .request_response::<[f32], [f32]>()
+            .request_user_header::<PatchRequest>()
+            .response_user_header::<PatchResponse>()
+            .open()
+            .map_err(|e| match e {
+                RequestResponseOpenError::DoesNotExist => {
+                    ShmError::Unavailable(service.to_string())
+                }
+                e => ipc_error("open the patch service", service, e),
+            })?;
+        let client = patch
+            .client_builder()
+            .initial_max_slice_len(max_rows * dim)
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| ipc_error("create the patch client", service, e))?;
+        let request_ready = node
+            .service_builder(&names.request_ready)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_error("open the request-ready event", service, e))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_error("create the request-ready notifier", service, e))?;
+        let response_ready = node
+            .service_builder(&names.response_ready)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_error("open the response-ready event", service, e))?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_error("create the response-ready listener", service, e))?;
+        Ok(ShmClient {
+            client,
+            request_ready,
+            response_ready,
+            service: service.to_string(),
+            max_rows,
+            dim,
+            seq: 0,
+            _node: node,
+        })
+    }
+
+    /// The width of each request row.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Sends `rows` x `dim` hidden states and waits up to `deadline` for the answer.
+    ///
+    /// `action_out` receives v (`rows * action_dim`, the sidecar's REB decides A) and
+    /// `hidden_out`, when given, Z' (`rows * dim`). Both are written only on success; on
+    /// [`ShmError::Timeout`] the caller uses its own unpatched result.
+    pub fn patch(
+        &mut self,
+        hidden: &[f32],
+        rows: usize,
+        deadline: Duration,
+        action_out: &mut [f32],
+        hidden_out: Option<&mut [f32]>,
+    ) -> Result<ShmPatch, ShmError> {
+        let start = Instant::now();
+        if rows == 0 || rows > self.max_rows {
+            return Err(ShmError::InvalidArgument(format!(
+                "rows = {rows} is outside 1..={}",
+                self.max_rows
+            )));
+        }
+        if hidden.len() != rows * self.dim {
+            return Err(ShmError::InvalidArgument(format!(
+                "hidden holds {} values, expected rows * dim = {}",
+                hidden.len(),
+                rows * self.dim
+            )));
+        }
+        if let Some(z) = &hidden_out {
+            if z.len() != rows * self.dim {
+                return Err(ShmError::InvalidArgument(format!(
+                    "hidden_out holds {} values, expected rows * dim = {}",
+                    z.len(),
+                    rows * self.dim
+                )));
+            }
+        }
+        self.seq += 1;
+        let seq = self.seq;
+        let mut request = self
+            .client
+            .loan_slice_uninit(rows * self.dim)
+            .map_err(|e| ipc_error("loan a request", &self.service, e))?;
+        *request.user_header_mut() = PatchRequest {
+            version: WIRE_VERSION,
+            flags: if hidden_out.is_some() {
+                FLAG_RETURN_HIDDEN
+            } else {
+                0
+            },
+            seq,
+            episode: 0,
+            chunk: 0,
+            step: 0,
+            rows: rows as u32,
+            dim: self.dim as u32,
+        };
+        let pending = request
+            .write_from_slice(hidden)
+            .send()
+            .map_err(|e| ipc_error("send a request", &self.service, e))?;
+        if let Err(e) = self.request_ready.notify() {
+            return Err(ipc_error("notify request-ready", &self.service, e));
+        }
+        let deadline_at = start + deadline;
+        loop {
+            let response = pending
+                .receive()
+                .map_err(|e| ipc_error("receive a response", &self.service, e))?;
+            if let Some(response) = response {
+                let h = *response.user_header();
+                return read_response(
+                    &h,
+                    response.payload(),
+                    seq,
+                    rows,
+                    self.dim,
+                    action_out,
+                    hidden_out,
+                );
+            }
+            let now = Instant::now();
+            if now >= deadline_at {
+                return Err(ShmError::Timeout(deadline));
+            }
+            // Woken by any answer of the sidecar; a spurious wake just loops.
+            let _ = self.response_ready.timed_wait(|_| {}, deadline_at - now);
+        }
+    }
+}
+
+/// Checks a response against the request and copies its payload out.
+fn read_response(
+    h: &PatchResponse,
+    payload: &[f32],
+    seq: u64,
+    rows: usize,
+    dim: usize,
+    action_out: &mut [f32],
+    hidden_out: Option<&mut [f32]>,
+) -> Result<ShmPatch, ShmError> {
+    if h.version != WIRE_VERSION {
+        return Err(ShmError::BadResponse(format!("wire version {}", h.version)));
+    }
+    if h.seq != seq {
+        return Err(ShmError::BadResponse(format!(
+            "seq {} answers request {seq}",
+            h.seq
+        )));
+    }
+    if h.status != 0 {
+        return Err(ShmError::Rejected(h.status));
+    }
+    let a = h.action_dim as usize;
+    let with_hidden = h.flags & FLAG_RETURN_HIDDEN != 0;
+    let expected = rows * a + if with_hidden { rows * dim } else { 0 };
+    if h.rows as usize != rows
+        || payload.len() != expected
+        || with_hidden != hidden_out.is_some()
+        || h.num_routes as usize > MAX_ROUTES
+    {
+        return Err(ShmError::BadResponse(format!(
+            "header (rows {}, action_dim {a}, flags {:#x}, {} routes) and payload of {} values \
+             do not answer a request of {rows} rows",
+            h.rows,
+            h.flags,
+            h.num_routes,
+            payload.len()
+        )));
+    }
+    if action_out.len() != rows * a {
+        return Err(ShmError::InvalidArgument(format!(
+            "action_out holds {} values, the sidecar answers rows * action_dim = {}",
+            action_out.len(),
+            rows * a
+        )));
+    }
+    let (v, z) = payload.split_at(rows * a);
+    action_out.copy_from_slice(v);
+    if let Some(out) = hidden_out {
+        out.copy_from_slice(z);
+    }
+    Ok(ShmPatch {
+        seq,
+        route: h.route,
+        num_routes: h.num_routes,
+        probs: h.probs,
+        action_dim: a,
+        compute_ns: h.compute_ns,
+    })
+}

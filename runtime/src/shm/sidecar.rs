@@ -1,0 +1,315 @@
+//! The patch server behind `failpatch sidecar`: an iceoryx2 request-response server that
+//! patches one denoising step's hidden states per request (contract 3).
+//!
+//! Requests are read in place from shared memory and responses are written straight into
+//! loaned shared memory: the only copies are the ones the patch itself makes. Sizes are
+//! static (`initial_max_slice_len` is `max_rows * (d + A)` for responses), so serving never
+//! reallocates. The server sleeps on the `<service>/request-ready` event (woken by clients)
+//! and notifies `<service>/response-ready` after every answer.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+
+use super::wire::{
+    validate_request, PatchRequest, PatchResponse, FLAG_RETURN_HIDDEN, REQUEST_READY_SUFFIX,
+    RESPONSE_READY_SUFFIX, WIRE_VERSION,
+};
+use super::{ipc_error, ShmError};
+use crate::reb::{PatchError, Patcher, Reb};
+
+/// How long one wait on the request-ready event lasts before the server checks for
+/// SIGINT/SIGTERM (a request that arrives wakes it at once).
+const WAKE_INTERVAL: Duration = Duration::from_millis(100);
+
+/// Settings of a [`Sidecar`].
+#[derive(Clone, Debug)]
+pub struct SidecarOptions {
+    /// Name of the patch service; the event services append `/request-ready` and
+    /// `/response-ready`.
+    pub service: String,
+    /// Largest `rows` a request may carry (the chunk length H).
+    pub max_rows: usize,
+    /// Install SIGINT/SIGTERM handlers so [`Sidecar::run`] returns on them (the CLI does;
+    /// an embedding program that has its own handlers leaves this off).
+    pub handle_signals: bool,
+}
+
+impl Default for SidecarOptions {
+    fn default() -> Self {
+        SidecarOptions {
+            service: super::wire::DEFAULT_PATCH_SERVICE.to_string(),
+            max_rows: 50,
+            handle_signals: false,
+        }
+    }
+}
+
+/// Counters of a running sidecar.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SidecarStats {
+    /// Requests answered with status 0.
+    pub served: u64,
+    /// Requests answered with an error status.
+    pub rejected: u64,
+    /// Responses that could not be delivered (the client was gone).
+    pub undeliverable: u64,
+}
+
+type PatchServer = Server<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
+
+/// A patch server bound to its services; call [`Sidecar::run`] or [`Sidecar::serve_pending`].
+pub struct Sidecar {
+    // Field order is drop order: ports before the node that owns them.
+    server: PatchServer,
+    request_ready: Listener<ipc::Service>,
+    response_ready: Notifier<ipc::Service>,
+    patcher: Patcher,
+    options: SidecarOptions,
+    hidden_dim: usize,
+    action_dim: usize,
+    stats: SidecarStats,
+    node: Node<ipc::Service>,
+}
+
+impl Sidecar {
+    /// Creates the node (removing the resources of dead nodes first, so a sidecar killed
+    /// with SIGKILL never blocks its successor), the patch service and both event services.
+    pub fn new(reb: Arc<Reb>, options: SidecarOptions) -> Result<Self, ShmError> {
+        if options.max_rows == 0 {
+            return Err(ShmError::InvalidArgument(
+                "max_rows must be at least 1".into(),
+            ));
+        }
+        let dims = reb.dims();
+        let hidden_dim = dims.hidden_dim;
+        let action_dim = if reb.has_action_proj() {
+            dims.action_dim
+        } else {
+            0
+        };
+        let patcher = Patcher::new(reb, options.max_rows)
+            .map_err(|e| ShmError::InvalidArgument(e.to_string()))?;
+
+        let node = super::create_node("failpatch-sidecar", options.handle_signals)?;
+        let names = super::service_names(&options.service)?;
+        let service = node
+            .service_builder(&names.patch)
+            .request_response::<[f32], [f32]>()
+            .request_user_header::<PatchRequest>()
+            .response_user_header::<PatchResponse>()
+            .open_or_create()
+            .map_err(|e| ipc_error("open or create the patch service", &options.service, e))?;
+        let server = service
+            .server_builder()
+            .initial_max_slice_len(options.max_rows * (hidden_dim + action_dim))
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| ipc_error("create the patch server", &options.service, e))?;
+        let request_ready = node
+            .service_builder(&names.request_ready)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_error("open the request-ready event", &options.service, e))?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_error("create the request-ready listener", &options.service, e))?;
+        let response_ready = node
+            .service_builder(&names.response_ready)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_error("open the response-ready event", &options.service, e))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_error("create the response-ready notifier", &options.service, e))?;
+        Ok(Sidecar {
+            server,
+            request_ready,
+            response_ready,
+            patcher,
+            options,
+            hidden_dim,
+            action_dim,
+            stats: SidecarStats::default(),
+            node,
+        })
+    }
+
+    /// The services this sidecar serves: patch, request-ready, response-ready.
+    pub fn service_names(&self) -> [String; 3] {
+        let s = &self.options.service;
+        [
+            s.clone(),
+            format!("{s}{REQUEST_READY_SUFFIX}"),
+            format!("{s}{RESPONSE_READY_SUFFIX}"),
+        ]
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> SidecarStats {
+        self.stats
+    }
+
+    /// Serves until SIGINT or SIGTERM (with `handle_signals`), sleeping on the
+    /// request-ready event in between.
+    pub fn run(&mut self) -> Result<SidecarStats, ShmError> {
+        loop {
+            self.wait_for_requests(WAKE_INTERVAL);
+            self.serve_pending()?;
+            if self.node.wait(Duration::ZERO).is_err() {
+                tracing::info!(
+                    served = self.stats.served,
+                    rejected = self.stats.rejected,
+                    undeliverable = self.stats.undeliverable,
+                    "termination requested; shutting down"
+                );
+                return Ok(self.stats);
+            }
+        }
+    }
+
+    /// Sleeps until a client notifies request-ready or `timeout` passes.
+    pub fn wait_for_requests(&self, timeout: Duration) {
+        // An interrupted wait is not an error: the caller checks for termination next.
+        if let Err(e) = self.request_ready.timed_wait(|_| {}, timeout) {
+            tracing::debug!("request-ready wait ended early: {e:?}");
+        }
+    }
+
+    /// Answers every request waiting in the server's queue; returns how many.
+    pub fn serve_pending(&mut self) -> Result<usize, ShmError> {
+        let mut answered = 0;
+        loop {
+            let request = match self.server.receive() {
+                Ok(Some(r)) => r,
+                Ok(None) => break,
+                Err(e) => return Err(ipc_error("receive a request", &self.options.service, e)),
+            };
+            let start = Instant::now();
+            let header = *request.user_header();
+            let payload: &[f32] = request.payload();
+            let outcome = self.answer(&request, &header, payload, start);
+            match outcome {
+                Ok(()) => self.stats.served += 1,
+                Err(Answer::Rejected { status, reason }) => {
+                    self.stats.rejected += 1;
+                    tracing::warn!(seq = header.seq, status, "rejected request: {reason}");
+                    let response = PatchResponse {
+                        version: WIRE_VERSION,
+                        status,
+                        seq: header.seq,
+                        compute_ns: elapsed_ns(start),
+                        ..PatchResponse::default()
+                    };
+                    match request.loan_slice(0) {
+                        Ok(mut r) => {
+                            *r.user_header_mut() = response;
+                            if let Err(e) = r.send() {
+                                self.undeliverable(header.seq, &e);
+                            }
+                        }
+                        Err(e) => self.undeliverable(header.seq, &e),
+                    }
+                }
+                Err(Answer::Undeliverable(e)) => self.undeliverable(header.seq, &e),
+            }
+            answered += 1;
+            if let Err(e) = self.response_ready.notify() {
+                tracing::warn!("could not notify response-ready: {e:?}");
+            }
+        }
+        Ok(answered)
+    }
+
+    fn undeliverable(&mut self, seq: u64, e: &dyn std::fmt::Debug) {
+        self.stats.undeliverable += 1;
+        tracing::warn!(seq, "response could not be delivered (client gone?): {e:?}");
+    }
+
+    /// Validates, patches straight into a loaned response and sends it.
+    fn answer(
+        &mut self,
+        request: &iceoryx2::active_request::ActiveRequest<
+            ipc::Service,
+            [f32],
+            PatchRequest,
+            [f32],
+            PatchResponse,
+        >,
+        header: &PatchRequest,
+        payload: &[f32],
+        start: Instant,
+    ) -> Result<(), Answer> {
+        let valid = validate_request(
+            header,
+            payload.len(),
+            self.hidden_dim,
+            self.options.max_rows,
+        )
+        .map_err(|e| Answer::Rejected {
+            status: e.status(),
+            reason: e.to_string(),
+        })?;
+        let rows = valid.rows;
+        let v_len = rows * self.action_dim;
+        let z_len = if valid.return_hidden {
+            rows * self.hidden_dim
+        } else {
+            0
+        };
+        let mut response = request
+            .loan_slice(v_len + z_len)
+            .map_err(|e| Answer::Undeliverable(format!("{e:?}")))?;
+        let (v, z) = response.payload_mut().split_at_mut(v_len);
+        let info = self
+            .patcher
+            .patch(
+                payload,
+                rows,
+                self.hidden_dim,
+                (self.action_dim > 0).then_some(v),
+                valid.return_hidden.then_some(z),
+            )
+            .map_err(|e| Answer::Rejected {
+                status: patch_status(&e),
+                reason: e.to_string(),
+            })?;
+        *response.user_header_mut() = PatchResponse {
+            version: WIRE_VERSION,
+            status: 0,
+            seq: header.seq,
+            route: info.route,
+            num_routes: info.num_routes,
+            probs: info.probs,
+            rows: rows as u32,
+            action_dim: self.action_dim as u32,
+            flags: if valid.return_hidden {
+                FLAG_RETURN_HIDDEN
+            } else {
+                0
+            },
+            compute_ns: elapsed_ns(start),
+        };
+        response
+            .send()
+            .map_err(|e| Answer::Undeliverable(format!("{e:?}")))
+    }
+}
+
+/// How one request ended, when it did not end with a delivered answer.
+enum Answer {
+    Rejected { status: i32, reason: String },
+    Undeliverable(String),
+}
+
+fn patch_status(e: &PatchError) -> i32 {
+    crate::ffi::patch_status(e) as i32
+}
+
+fn elapsed_ns(start: Instant) -> u32 {
+    u32::try_from(start.elapsed().as_nanos()).unwrap_or(u32::MAX)
+}
