@@ -12,6 +12,7 @@
 
 use crate::policy::{Noise, Observation, Policy};
 use crate::reb::{Patcher, MAX_ROUTES};
+use crate::shm::{routes_field, ChunkPublisher, PublishedChunk};
 use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -92,6 +93,16 @@ pub enum ControllerError {
 struct Request {
     observation: Observation,
     seed: u64,
+    /// CLOCK_MONOTONIC ns when the observation was handed to the worker.
+    t_obs_ns: u64,
+}
+
+/// What the worker needs to publish chunks.
+#[derive(Clone, Copy)]
+struct PublishSettings {
+    n_exec: u32,
+    rows: usize,
+    action_dim: usize,
 }
 
 struct Reply {
@@ -142,6 +153,18 @@ impl Controller {
         patcher: Option<Patcher>,
         options: ControllerOptions,
     ) -> Result<Self, ControllerError> {
+        Self::with_chunk_service(policy, patcher, options, None)
+    }
+
+    /// Like [`Controller::new`], and the worker also publishes every chunk it produces on
+    /// the action-chunk service `chunk_service` (contract 3, e.g. `failpatch/actions`).
+    /// Publishing happens on the worker thread, never in `tick()`.
+    pub fn with_chunk_service(
+        policy: Policy,
+        patcher: Option<Patcher>,
+        options: ControllerOptions,
+        chunk_service: Option<&str>,
+    ) -> Result<Self, ControllerError> {
         let m = policy.manifest().clone();
         let n_exec = if options.n_exec == 0 {
             m.n_exec
@@ -164,10 +187,47 @@ impl Controller {
         let (to_worker, requests) = mpsc::sync_channel::<Request>(1);
         let (replies, from_worker) = mpsc::sync_channel::<Reply>(1);
         let (recycle, recycled) = mpsc::sync_channel::<Vec<f32>>(2);
+        let (opened, publisher_opened) = mpsc::sync_channel::<Result<(), String>>(1);
+        let service = chunk_service.map(str::to_string);
+        let publish = PublishSettings {
+            n_exec: n_exec as u32,
+            rows: m.horizon,
+            action_dim: robot_dims,
+        };
         let worker = std::thread::Builder::new()
             .name("failpatch-inference".into())
-            .spawn(move || worker_loop(policy, patcher, requests, replies, recycled))
+            .spawn(move || {
+                // iceoryx2 ports stay on the thread that created them.
+                let publisher = match service
+                    .as_deref()
+                    .map(|s| ChunkPublisher::open(s, publish.rows, publish.action_dim))
+                {
+                    None => None,
+                    Some(Ok(p)) => Some(p),
+                    Some(Err(e)) => {
+                        let _ = opened.send(Err(e.to_string()));
+                        return;
+                    }
+                };
+                let _ = opened.send(Ok(()));
+                worker_loop(
+                    policy, patcher, requests, replies, recycled, publisher, publish,
+                )
+            })
             .map_err(|e| ControllerError::Thread(e.to_string()))?;
+        match publisher_opened.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                let _ = worker.join();
+                return Err(ControllerError::InvalidOption(format!(
+                    "chunk service: {e}"
+                )));
+            }
+            Err(_) => {
+                let _ = worker.join();
+                return Err(ControllerError::Thread("the worker thread ended".into()));
+            }
+        }
         // Zeros with every mask valid: a usable observation until the caller pushes one.
         let mut template = Observation::zeros(&m.observation);
         for t in &mut template.tensors {
@@ -260,7 +320,12 @@ impl Controller {
         let seed = self
             .seed
             .wrapping_add(self.stats.chunks + self.stats.errors);
-        match tx.try_send(Request { observation, seed }) {
+        let t_obs_ns = crate::shm::monotonic_ns();
+        match tx.try_send(Request {
+            observation,
+            seed,
+            t_obs_ns,
+        }) {
             Ok(()) => self.requested = true,
             Err(TrySendError::Full(r)) | Err(TrySendError::Disconnected(r)) => {
                 self.latest = Some(r.observation)
@@ -382,12 +447,34 @@ fn worker_loop(
     requests: Receiver<Request>,
     replies: SyncSender<Reply>,
     recycled: Receiver<Vec<f32>>,
+    mut publisher: Option<ChunkPublisher>,
+    publish: PublishSettings,
 ) {
-    while let Ok(Request { observation, seed }) = requests.recv() {
+    let mut chunk_index = 0u32;
+    while let Ok(Request {
+        observation,
+        seed,
+        t_obs_ns,
+    }) = requests.recv()
+    {
         let began = Instant::now();
         let result = policy
             .infer(&observation, Noise::Seed(seed), patcher.as_mut())
             .map(|chunk| {
+                if let Some(publisher) = publisher.as_mut() {
+                    let meta = PublishedChunk {
+                        episode: 0,
+                        chunk: chunk_index,
+                        n_exec: publish.n_exec,
+                        routes: routes_field(&chunk.routes),
+                        t_obs_ns,
+                        t_ready_ns: crate::shm::monotonic_ns(),
+                    };
+                    if let Err(e) = publisher.publish(&meta, &chunk.actions) {
+                        tracing::warn!("could not publish chunk {chunk_index}: {e}");
+                    }
+                }
+                chunk_index = chunk_index.wrapping_add(1);
                 let mut actions = recycled.try_recv().unwrap_or_default();
                 actions.clear();
                 actions.extend_from_slice(&chunk.actions);

@@ -9,7 +9,7 @@ use failpatch::latency::LatencySummary;
 use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
 use failpatch::reb::{InitOptions, WeightDtype};
-use failpatch::shm::{ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
+use failpatch::shm::{routes_field, ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
 use std::path::{Path, PathBuf};
@@ -162,6 +162,9 @@ struct RunArgs {
     /// failpatch/actions.
     #[arg(long)]
     publish: Option<String>,
+    /// With --publish: how long to stay alive after publishing so subscribers can read.
+    #[arg(long, default_value_t = 500)]
+    publish_linger_ms: u64,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -287,15 +290,6 @@ fn main() -> ExitCode {
     }
 }
 
-/// Routes per step as the `ActionChunk` header carries them (255 past the last step).
-fn routes_u8(routes: &[u32]) -> [u8; 16] {
-    let mut out = [u8::MAX; 16];
-    for (o, &r) in out.iter_mut().zip(routes) {
-        *o = u8::try_from(r).unwrap_or(u8::MAX);
-    }
-    out
-}
-
 /// `failpatch sidecar`: serves patches until SIGINT/SIGTERM.
 fn sidecar(reb_path: &Path, service: &str, max_rows: usize) -> Result<(), String> {
     init_logging();
@@ -324,6 +318,7 @@ fn sidecar(reb_path: &Path, service: &str, max_rows: usize) -> Result<(), String
         served = stats.served,
         rejected = stats.rejected,
         undeliverable = stats.undeliverable,
+        abandoned = stats.abandoned,
         "sidecar stopped"
     );
     Ok(())
@@ -383,16 +378,22 @@ fn run(args: &RunArgs) -> Result<(), String> {
         Some(values) => Noise::Given(values),
         None => Noise::Seed(seed),
     };
+    // Opened before inference, so subscribers that are already waiting connect meanwhile.
+    let mut publisher = match publish {
+        Some(service) => Some(
+            ChunkPublisher::open(service, m.horizon, m.robot_action_dims.len())
+                .map_err(|e| e.to_string())?,
+        ),
+        None => None,
+    };
     let t_obs_ns = failpatch::shm::monotonic_ns();
     let chunk = policy
         .infer(&observation, noise, patcher.as_mut())
         .map_err(|e| e.to_string())?;
-    if let Some(service) = publish {
-        let mut publisher = ChunkPublisher::open(service, m.horizon, chunk.robot_dims)
-            .map_err(|e| e.to_string())?;
+    if let (Some(publisher), Some(service)) = (publisher.as_mut(), publish) {
         let meta = PublishedChunk {
-            n_exec: m.horizon as u32,
-            routes: routes_u8(&chunk.routes),
+            n_exec: m.n_exec as u32,
+            routes: routes_field(&chunk.routes),
             t_obs_ns,
             t_ready_ns: failpatch::shm::monotonic_ns(),
             ..PublishedChunk::default()
@@ -401,6 +402,9 @@ fn run(args: &RunArgs) -> Result<(), String> {
             .publish(&meta, &chunk.actions)
             .map_err(|e| e.to_string())?;
         println!("published chunk seq {seq} on {service}");
+        // The sample lives in this process's shared memory: give subscribers time to
+        // take it before the process (and the memory) goes away.
+        std::thread::sleep(Duration::from_millis(args.publish_linger_ms));
     }
     let routes: Vec<i64> = chunk.routes.iter().map(|&r| r as i64).collect();
     tensor_file::write(

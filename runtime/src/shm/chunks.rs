@@ -30,6 +30,16 @@ pub struct PublishedChunk {
     pub t_ready_ns: u64,
 }
 
+/// Routes per denoising step as [`ActionChunk::routes`] carries them: one byte per step,
+/// 255 past the last step (and for a route above 254, which no REB has).
+pub fn routes_field(routes: &[u32]) -> [u8; 16] {
+    let mut out = [u8::MAX; 16];
+    for (o, &r) in out.iter_mut().zip(routes) {
+        *o = u8::try_from(r).unwrap_or(u8::MAX);
+    }
+    out
+}
+
 /// Publishes chunks of `rows x action_dim` actions.
 pub struct ChunkPublisher {
     publisher: Publisher<ipc::Service, [f32], ActionChunk>,

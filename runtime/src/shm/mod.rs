@@ -17,7 +17,7 @@ pub mod wire;
 
 use iceoryx2::prelude::*;
 
-pub use chunks::{ChunkPublisher, ChunkSubscriber, PublishedChunk};
+pub use chunks::{routes_field, ChunkPublisher, ChunkSubscriber, PublishedChunk};
 pub use client::{ShmClient, ShmPatch};
 pub use sidecar::{Sidecar, SidecarOptions, SidecarStats};
 pub use wire::{ActionChunk, PatchRequest, PatchResponse, RequestError};
@@ -55,6 +55,9 @@ pub enum ShmError {
     /// The sidecar answered with an error status (an `fp_status` code).
     #[error("the sidecar rejected the request with status {0}")]
     Rejected(i32),
+    /// SIGINT or SIGTERM arrived while starting up.
+    #[error("interrupted by a termination signal")]
+    Interrupted,
     /// A response that disagrees with its own header or the request.
     #[error("malformed response: {0}")]
     BadResponse(String),
@@ -72,6 +75,7 @@ impl ShmError {
             ShmError::Timeout(_) => FP_STATUS_TIMEOUT,
             ShmError::Rejected(code) => crate::ffi::fp_status::from_code(*code),
             ShmError::BadResponse(_) => FP_STATUS_INVALID_FORMAT,
+            ShmError::Interrupted => FP_STATUS_UNAVAILABLE,
         }
     }
 }

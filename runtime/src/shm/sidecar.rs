@@ -58,6 +58,9 @@ pub struct SidecarStats {
     pub rejected: u64,
     /// Responses that could not be delivered (the client was gone).
     pub undeliverable: u64,
+    /// Requests skipped because their client had stopped waiting (deadline passed or
+    /// process gone) before the sidecar got to them.
+    pub abandoned: u64,
 }
 
 type PatchServer = Server<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
@@ -96,6 +99,13 @@ impl Sidecar {
             .map_err(|e| ShmError::InvalidArgument(e.to_string()))?;
 
         let node = super::create_node("failpatch-sidecar", options.handle_signals)?;
+        if options.handle_signals {
+            // iceoryx2 installs its SIGINT/SIGTERM handlers on the first wait; do it now so
+            // a signal right after start-up is a clean shutdown, not the default action.
+            if node.wait(Duration::ZERO).is_err() {
+                return Err(ShmError::Interrupted);
+            }
+        }
         let names = super::service_names(&options.service)?;
         let service = node
             .service_builder(&names.patch)
@@ -165,6 +175,7 @@ impl Sidecar {
                     served = self.stats.served,
                     rejected = self.stats.rejected,
                     undeliverable = self.stats.undeliverable,
+                    abandoned = self.stats.abandoned,
                     "termination requested; shutting down"
                 );
                 return Ok(self.stats);
@@ -191,6 +202,13 @@ impl Sidecar {
             };
             let start = Instant::now();
             let header = *request.user_header();
+            if !request.is_connected() {
+                // The client gave up (its deadline passed) or died: patching it would only
+                // delay the requests behind it.
+                self.stats.abandoned += 1;
+                tracing::debug!(seq = header.seq, "skipped a request its client abandoned");
+                continue;
+            }
             let payload: &[f32] = request.payload();
             let outcome = self.answer(&request, &header, payload, start);
             match outcome {
