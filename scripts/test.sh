@@ -38,5 +38,8 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 .venv/bin/python tests/reference/test_reference.py
 .venv/bin/python tests/reference/test_policy_reference.py
 cargo build -p failpatch-ort-plugin --locked  # the cdylib runtime/tests/plugin.rs loads
+# The Python shared-memory client (contract 3) end to end against the real sidecar binary.
+cargo build -p failpatch --bin failpatch --locked
+.venv/bin/python examples/python/test_client.py
 # FAILPATCH_REQUIRE_TOOLS: tests/c_abi.rs fails instead of skipping when a tool is missing.
 FAILPATCH_REQUIRE_TOOLS=1 cargo test --workspace --locked --no-fail-fast

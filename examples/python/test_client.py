@@ -430,13 +430,10 @@ def test_action_chunks():
             got = sub.try_receive()
         assert run.wait(timeout=300) == 0, run.stderr.read().decode()
         got = got or sub.receive(0.5)
-    if got is None:
-        # iceoryx2 samples live in the publisher's data segment; a publisher process that exits
-        # right after send() removes it before another process can map it ("Unable to establish
-        # connection to new sender"). Needs a long-lived (or lingering) Rust publisher.
-        print("[actions] KNOWN ISSUE: the chunk of the one-shot `failpatch run --publish` did not reach "
-              "the Python subscriber (the publisher exits before a subscriber can map its segment)")
-        return
+    # `failpatch run --publish` opens its publisher before inference and lingers after
+    # publishing: a sample lives in the publisher's shared memory, so a publisher that exits
+    # at once takes it away before another process can map it.
+    assert got is not None, "the chunk of `failpatch run --publish` did not reach the subscriber"
     header, actions = got
     want = read_safetensors(out)
     n = m["num_steps"]
