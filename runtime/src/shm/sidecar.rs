@@ -26,6 +26,10 @@ use crate::reb::{PatchError, Patcher, Reb};
 /// SIGINT/SIGTERM (a request that arrives wakes it at once).
 const WAKE_INTERVAL: Duration = Duration::from_millis(100);
 
+/// Most requests [`Sidecar::serve_pending`] answers per call, so a client that sends
+/// back-to-back cannot keep the server from noticing SIGINT/SIGTERM.
+const MAX_BATCH: usize = 64;
+
 /// Settings of a [`Sidecar`].
 #[derive(Clone, Debug)]
 pub struct SidecarOptions {
@@ -167,9 +171,13 @@ impl Sidecar {
     /// Serves until SIGINT or SIGTERM (with `handle_signals`), sleeping on the
     /// request-ready event in between.
     pub fn run(&mut self) -> Result<SidecarStats, ShmError> {
+        let mut backlog = false;
         loop {
-            self.wait_for_requests(WAKE_INTERVAL);
-            self.serve_pending()?;
+            if !backlog {
+                self.wait_for_requests(WAKE_INTERVAL);
+            }
+            // A full batch may leave requests whose wake-ups were already consumed.
+            backlog = self.serve_pending()? == MAX_BATCH;
             if self.node.wait(Duration::ZERO).is_err() {
                 tracing::info!(
                     served = self.stats.served,
@@ -191,10 +199,11 @@ impl Sidecar {
         }
     }
 
-    /// Answers every request waiting in the server's queue; returns how many.
+    /// Answers the requests waiting in the server's queue (at most 64 per call, so the
+    /// caller gets to check for termination); returns how many were answered.
     pub fn serve_pending(&mut self) -> Result<usize, ShmError> {
         let mut answered = 0;
-        loop {
+        while answered < MAX_BATCH {
             let request = match self.server.receive() {
                 Ok(Some(r)) => r,
                 Ok(None) => break,
