@@ -305,11 +305,25 @@ fn a_killed_sidecar_times_out_and_a_restarted_one_serves_the_same_client() {
         assert!(v.iter().all(|x| x.is_nan()), "outputs untouched on a miss");
     }
 
-    let _restarted = SidecarProcess::start(&reb_path, &name);
+    let mut restarted = SidecarProcess::start(&reb_path, &name);
     let (v, _) = patch_until_served(&mut client, &z, ROWS);
     assert_eq!(
         v, served_v,
         "the restarted sidecar answers as the first did"
+    );
+
+    // Killed again with no client attached: the stale service belongs to dead nodes only,
+    // and the next sidecar must still start and serve a new client.
+    drop(client);
+    restarted.0.kill().unwrap();
+    restarted.wait();
+    let mut third = SidecarProcess::start(&reb_path, &name);
+    let mut client = connect(&name);
+    let (v, _) = patch_until_served(&mut client, &z, ROWS);
+    assert_eq!(v, served_v);
+    assert!(
+        third.0.try_wait().unwrap().is_none(),
+        "the third sidecar is running"
     );
 }
 
