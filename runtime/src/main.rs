@@ -8,7 +8,9 @@ use failpatch::backend::BackendKind;
 use failpatch::latency::LatencySummary;
 use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
-use failpatch::reb::{InitOptions, WeightDtype};
+#[cfg(feature = "ort")]
+use failpatch::reb::{export_reb_onnx, onnx_export, RebWeights};
+use failpatch::reb::{InitOptions, OnnxVariant, WeightDtype};
 use failpatch::shm::{routes_field, ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
@@ -171,8 +173,15 @@ struct RunArgs {
 enum Scenario {
     /// The Null route: router plus W_v only.
     PatchNull,
-    /// Expert 1 forced: router, one SwiGLU expert on every row, W_v.
+    /// An expert forced (the route the router gives the expert-routed hidden states):
+    /// router, one SwiGLU expert on every row, W_v.
     PatchExpert,
+    /// ONNX Runtime on the Top-1 export (an `If` on the route runs the gathered chosen
+    /// expert), on the Null-routed and expert-routed hidden states, 1 thread and all.
+    OrtTop1,
+    /// ONNX Runtime on the dense export (all K experts evaluated, the chosen one
+    /// selected), on the expert-routed hidden states, 1 thread and all.
+    OrtDense,
     /// One chunk of the test policy (prefix, 10 steps, 10 patches) per backend.
     PolicyChunk,
     /// All of the above.
@@ -717,71 +726,324 @@ fn bench(
     deadline: Duration,
     reb: Option<&Path>,
 ) -> Result<(), String> {
-    let reb = match reb {
-        Some(path) => Reb::load(path).map_err(|e| e.to_string())?,
-        None => Reb::from_bytes(
-            &InitOptions::default()
-                .to_bytes()
-                .map_err(|e| e.to_string())?,
-        )
-        .map_err(|e| e.to_string())?,
+    let bytes = match reb {
+        Some(path) => std::fs::read(path)
+            .map_err(|e| format!("cannot read REB file {}: {e}", path.display()))?,
+        None => InitOptions::default()
+            .to_bytes()
+            .map_err(|e| e.to_string())?,
     };
-    let reb = Arc::new(reb);
+    let reb = Arc::new(Reb::from_bytes(&bytes).map_err(|e| e.to_string())?);
     let dims = reb.dims();
     let (rows, d) = (50, dims.hidden_dim);
+    let all_threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!(
-        "patch bench: H = {rows}, d = {d}, d_e = {}, K = {}, A = {}, kernel {}, {iters} iterations after {warmup} warm-up, deadline {} us",
+        "patch bench: H = {rows}, d = {d}, d_e = {}, K = {}, A = {}, kernel {}, {iters} iterations after {warmup} warm-up, deadline {} us, {all_threads} threads available",
         dims.expert_dim,
         dims.num_experts,
         dims.action_dim,
         reb.kernel().name(),
         deadline.as_micros()
     );
-    let mut rng = Rng(7);
-    let z: Vec<f32> = (0..rows * d).map(|_| rng.normal()).collect();
-    let mut action = vec![0.0f32; rows * dims.action_dim];
-    if matches!(scenario, Scenario::PolicyChunk | Scenario::All) {
+    let wants = |s: Scenario| scenario == Scenario::All || scenario == s;
+    if wants(Scenario::PolicyChunk) {
         bench_policy_chunk(reb.clone(), iters.clamp(1, 50), warmup.clamp(1, 5))?;
         if scenario == Scenario::PolicyChunk {
             return Ok(());
         }
     }
-    let scenarios = [
-        (Scenario::PatchNull, RouteMode::Null),
-        (Scenario::PatchExpert, RouteMode::Expert(1)),
-    ];
-    for (name, mode) in scenarios {
-        if scenario != Scenario::All && scenario != name {
-            continue;
+
+    // Every engine is timed on the same hidden states: the first draws the router sends
+    // to the Null route and to an expert (the patcher's forced modes time those routes
+    // regardless; ONNX Runtime can only follow its router).
+    let (null, expert) = routed_hidden_states(&reb, rows)?;
+    let expert_route = if expert.route == 0 { 1 } else { expert.route };
+    let mut peers = Vec::new();
+    for (name, variant) in [
+        (Scenario::OrtTop1, OnnxVariant::Top1),
+        (Scenario::OrtDense, OnnxVariant::Dense),
+    ] {
+        if wants(name) {
+            match ort_peers(&bytes, variant, [1, all_threads]) {
+                Ok(found) => peers.extend(found),
+                Err(e) => println!("ort-{}: skipped: {e}", variant.name()),
+            }
         }
+    }
+    let mut action = vec![0.0f32; rows * dims.action_dim];
+    let mut time_patch = |mode: RouteMode, z: &[f32]| -> Result<(), String> {
         let options = PatcherOptions {
             max_rows: rows,
             max_patch_norm: None,
             route_mode: mode,
         };
         let mut patcher = Patcher::with_options(reb.clone(), options).map_err(|e| e.to_string())?;
-        let mut samples = Vec::with_capacity(iters);
-        for i in 0..warmup + iters {
-            let action_out = (dims.action_dim > 0).then_some(&mut action[..]);
-            let began = Instant::now();
-            patcher
-                .patch(&z, rows, d, action_out, None)
-                .map_err(|e| e.to_string())?;
-            let took = began.elapsed();
-            if i >= warmup {
-                samples.push(took);
-            }
-        }
-        let label = if mode == RouteMode::Null {
-            "patch-null  "
-        } else {
-            "patch-expert"
+        let (label, route) = match mode {
+            RouteMode::Expert(r) => ("patch-expert", r),
+            _ => ("patch-null", 0),
         };
-        if let Some(s) = LatencySummary::from_samples(&mut samples, Some(deadline)) {
-            println!("{label}: {}  misses {}", s.line(), s.misses);
+        let mut samples = time_calls(iters, warmup, || {
+            let action_out = (dims.action_dim > 0).then_some(&mut action[..]);
+            patcher
+                .patch(z, rows, d, action_out, None)
+                .map(drop)
+                .map_err(|e| e.to_string())
+        })?;
+        report(&bench_label(label, 1, route), &mut samples, deadline);
+        Ok(())
+    };
+    if wants(Scenario::PatchNull) {
+        time_patch(RouteMode::Null, &null.z)?;
+    }
+    time_ort_peers(
+        &mut peers,
+        OnnxVariant::Top1,
+        &null.z,
+        rows,
+        iters,
+        warmup,
+        deadline,
+    )?;
+    if wants(Scenario::PatchExpert) {
+        time_patch(RouteMode::Expert(expert_route), &expert.z)?;
+    }
+    time_ort_peers(
+        &mut peers,
+        OnnxVariant::Top1,
+        &expert.z,
+        rows,
+        iters,
+        warmup,
+        deadline,
+    )?;
+    time_ort_peers(
+        &mut peers,
+        OnnxVariant::Dense,
+        &expert.z,
+        rows,
+        iters,
+        warmup,
+        deadline,
+    )?;
+    Ok(())
+}
+
+/// Hidden states `[H, d]` and the route the REB's router gives them.
+struct RoutedHidden {
+    z: Vec<f32>,
+    route: u32,
+}
+
+/// The first seeded draws whose Top-1 route is Null and an expert (up to 256 draws; when
+/// no draw takes one of them, the first draw stands in and a note says so).
+fn routed_hidden_states(
+    reb: &Arc<Reb>,
+    rows: usize,
+) -> Result<(RoutedHidden, RoutedHidden), String> {
+    const DRAWS: usize = 256;
+    let d = reb.dims().hidden_dim;
+    let mut patcher = Patcher::new(reb.clone(), rows).map_err(|e| e.to_string())?;
+    let mut rng = Rng(7);
+    let (mut first, mut null, mut expert) = (None, None, None);
+    for draw in 0..DRAWS {
+        let z: Vec<f32> = (0..rows * d).map(|_| rng.normal()).collect();
+        let route = patcher
+            .patch(&z, rows, d, None, None)
+            .map_err(|e| e.to_string())?
+            .route;
+        let slot = if route == 0 { &mut null } else { &mut expert };
+        if slot.is_none() {
+            println!("hidden states: draw {draw} takes route {route}");
+            *slot = Some(RoutedHidden {
+                z: z.clone(),
+                route,
+            });
+        }
+        if first.is_none() {
+            first = Some(RoutedHidden { z, route });
+        }
+        if null.is_some() && expert.is_some() {
+            break;
         }
     }
+    let mut fallback = |which: &str| {
+        let f = first.take().expect("DRAWS > 0 sets the first draw");
+        println!(
+            "hidden states: no draw of {DRAWS} takes {which}; using draw 0 (route {})",
+            f.route
+        );
+        f
+    };
+    let null = null.unwrap_or_else(|| fallback("the Null route"));
+    let expert = expert.unwrap_or_else(|| fallback("an expert route"));
+    Ok((null, expert))
+}
+
+/// `warmup + iters` calls of `call`; the durations of the last `iters`.
+fn time_calls(
+    iters: usize,
+    warmup: usize,
+    mut call: impl FnMut() -> Result<(), String>,
+) -> Result<Vec<Duration>, String> {
+    let mut samples = Vec::with_capacity(iters);
+    for i in 0..warmup + iters {
+        let began = Instant::now();
+        call()?;
+        let took = began.elapsed();
+        if i >= warmup {
+            samples.push(took);
+        }
+    }
+    Ok(samples)
+}
+
+/// `name  N thread(s)  route r` in a fixed width, so the summary lines align.
+fn bench_label(name: &str, threads: usize, route: u32) -> String {
+    let threads = format!("{threads} thread{}", if threads == 1 { "" } else { "s" });
+    format!("{name:<12} {threads:<10} route {route:<2}")
+}
+
+fn report(label: &str, samples: &mut [Duration], deadline: Duration) {
+    if let Some(s) = LatencySummary::from_samples(samples, Some(deadline)) {
+        println!("{label}: {}  misses {}", s.line(), s.misses);
+    }
+}
+
+/// Times every peer of `variant` on `z`, printing the route ONNX Runtime took.
+fn time_ort_peers(
+    peers: &mut [OrtPeer],
+    variant: OnnxVariant,
+    z: &[f32],
+    rows: usize,
+    iters: usize,
+    warmup: usize,
+    deadline: Duration,
+) -> Result<(), String> {
+    for peer in peers.iter_mut().filter(|p| p.variant == variant) {
+        let route = peer.route(z, rows)?;
+        let mut samples = time_calls(iters, warmup, || peer.run(z, rows))?;
+        let label = bench_label(&format!("ort-{}", variant.name()), peer.threads, route);
+        report(&label, &mut samples, deadline);
+    }
     Ok(())
+}
+
+/// One ONNX Runtime session of a REB export, with the intra-op thread count it uses.
+#[cfg(feature = "ort")]
+struct OrtPeer {
+    variant: OnnxVariant,
+    threads: usize,
+    session: ort::session::Session,
+    /// Fetches only the timed output (`action`, or `patched_hidden` without `W_v`).
+    timed: ort::session::RunOptions<ort::session::HasSelectedOutputs>,
+    /// Where the timed output is copied, as the patcher writes its output buffer.
+    out: Vec<f32>,
+}
+
+#[cfg(feature = "ort")]
+impl OrtPeer {
+    fn input<'a>(
+        z: &'a [f32],
+        rows: usize,
+    ) -> Result<Vec<(String, ort::session::SessionInputValue<'a>)>, String> {
+        let d = z.len() / rows;
+        let value = ort::value::TensorRef::from_array_view((vec![rows, d], z))
+            .map_err(|e| e.to_string())?;
+        Ok(vec![(onnx_export::INPUT_HIDDEN.to_string(), value.into())])
+    }
+
+    /// The route the export takes for `z` (one untimed run fetching every output).
+    fn route(&mut self, z: &[f32], rows: usize) -> Result<u32, String> {
+        let outputs = self
+            .session
+            .run(Self::input(z, rows)?)
+            .map_err(|e| e.to_string())?;
+        let (_, route) = outputs[onnx_export::OUTPUT_ROUTE]
+            .try_extract_tensor::<i64>()
+            .map_err(|e| e.to_string())?;
+        route
+            .first()
+            .and_then(|&r| u32::try_from(r).ok())
+            .ok_or_else(|| format!("the export's route output is {route:?}"))
+    }
+
+    /// One timed call: run, then copy the output into the peer's buffer.
+    fn run(&mut self, z: &[f32], rows: usize) -> Result<(), String> {
+        let outputs = self
+            .session
+            .run_with_options(Self::input(z, rows)?, &self.timed)
+            .map_err(|e| e.to_string())?;
+        let (_, values) = outputs[0]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| e.to_string())?;
+        self.out.clear();
+        self.out.extend_from_slice(values);
+        Ok(())
+    }
+}
+
+/// Sessions of `variant` exported from the REB file `bytes`, one per thread count.
+#[cfg(feature = "ort")]
+fn ort_peers(
+    bytes: &[u8],
+    variant: OnnxVariant,
+    threads: [usize; 2],
+) -> Result<Vec<OrtPeer>, String> {
+    failpatch::backend::ort::find_library()?;
+    let weights = RebWeights::from_safetensors(bytes).map_err(|e| e.to_string())?;
+    let timed_output = if weights.dims().action_dim > 0 {
+        onnx_export::OUTPUT_ACTION
+    } else {
+        onnx_export::OUTPUT_PATCHED
+    };
+    let model = export_reb_onnx(&weights, variant);
+    drop(weights);
+    let mut counts = threads.to_vec();
+    counts.dedup();
+    counts
+        .into_iter()
+        .map(|threads| {
+            let session = failpatch::backend::ort::session_from_memory(&model, threads)
+                .map_err(|e| e.to_string())?;
+            let timed = ort::session::RunOptions::new()
+                .map_err(|e| e.to_string())?
+                .with_outputs(ort::session::OutputSelector::no_default().with(timed_output));
+            Ok(OrtPeer {
+                variant,
+                threads,
+                session,
+                timed,
+                out: Vec::new(),
+            })
+        })
+        .collect()
+}
+
+/// Without the `ort` feature there is no ONNX Runtime peer.
+#[cfg(not(feature = "ort"))]
+struct OrtPeer {
+    variant: OnnxVariant,
+    threads: usize,
+}
+
+#[cfg(not(feature = "ort"))]
+impl OrtPeer {
+    fn route(&mut self, _z: &[f32], _rows: usize) -> Result<u32, String> {
+        unreachable!("no OrtPeer exists without the ort feature")
+    }
+
+    fn run(&mut self, _z: &[f32], _rows: usize) -> Result<(), String> {
+        unreachable!("no OrtPeer exists without the ort feature")
+    }
+}
+
+#[cfg(not(feature = "ort"))]
+fn ort_peers(
+    _bytes: &[u8],
+    _variant: OnnxVariant,
+    _threads: [usize; 2],
+) -> Result<Vec<OrtPeer>, String> {
+    Err("this build has no ONNX Runtime backend (the `ort` feature is off)".to_string())
 }
 
 /// Chunks of the test policy on each backend: prefix, per-step graph and per-step patch

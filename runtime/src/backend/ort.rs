@@ -88,6 +88,27 @@ fn environment() -> Result<&'static ort::environment::Environment, BackendError>
     })
 }
 
+/// A session for ONNX model bytes (e.g. [`crate::reb::export_reb_onnx`]) in the
+/// process-wide environment, with the backend's settings (all graph optimisations) and
+/// `threads` intra-op threads (0 = ONNX Runtime's default).
+pub fn session_from_memory(model: &[u8], threads: usize) -> Result<Session, BackendError> {
+    fn err(e: impl std::fmt::Display) -> BackendError {
+        BackendError::Load {
+            backend: NAME,
+            graph: PathBuf::from("<in-memory model>"),
+            reason: e.to_string(),
+        }
+    }
+    Session::builder(environment()?)
+        .map_err(err)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(err)?
+        .with_intra_threads(threads)
+        .map_err(err)?
+        .commit_from_memory(model)
+        .map_err(err)
+}
+
 enum Feed {
     Observation(String),
     Prefix(String),

@@ -1,0 +1,625 @@
+//! ONNX exports of the REB patch (opset 17, f32), as the peer that ONNX Runtime runs in
+//! `failpatch bench` and in the cross-engine tests.
+//!
+//! Both variants compute FAILPATCH.md inference steps 1-5 exactly for every route,
+//! including the Null route (route 0): the output of the Null route is `Z` itself.
+//! - [`OnnxVariant::Top1`]: the router, then `If(route > 0)`: the then-branch gathers
+//!   expert `route - 1` from the stacked weights (`[K, d, d_e]`, ...) and applies it; the
+//!   else-branch is `Identity(Z)`. One expert runs per call, none on the Null route.
+//! - [`OnnxVariant::Dense`]: what a PyTorch export gives by default: all K experts are
+//!   evaluated (`[K, rows, d_e]`, ...), then the chosen one's `dZ` is gathered and
+//!   `Where(route > 0, Z + s dZ, Z)` selects the result.
+//!
+//! The graph takes [`INPUT_HIDDEN`] `[rows, d]` (`rows` is symbolic) and outputs
+//! [`OUTPUT_ACTION`] `[rows, A]` (only when the REB carries `action_proj`),
+//! [`OUTPUT_PATCHED`] `[rows, d]`, [`OUTPUT_PROBS`] `[K+1]` and [`OUTPUT_ROUTE`] int64
+//! `[1]` (ArgMax over the probabilities, ties to the lowest index, as the [`Patcher`]).
+//!
+//! [`Patcher`]: super::Patcher
+
+use super::{decode_weights, LoadError, Reb, RebConfig, RebDims};
+use prost::Message;
+use safetensors::SafeTensors;
+use tract_onnx::pb::{
+    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
+};
+
+/// The graph input: the action hidden states `Z`, f32 `[rows, d]`.
+pub const INPUT_HIDDEN: &str = "action_hidden";
+/// The graph output `v = Z' W_v^T + b_v`, f32 `[rows, A]` (present when `A > 0`).
+pub const OUTPUT_ACTION: &str = "action";
+/// The graph output `Z'`, f32 `[rows, d]`.
+pub const OUTPUT_PATCHED: &str = "patched_hidden";
+/// The graph output: router probabilities `p_0..p_K`, f32 `[K+1]`.
+pub const OUTPUT_PROBS: &str = "probs";
+/// The graph output: the Top-1 route, int64 `[1]` (0 = Null).
+pub const OUTPUT_ROUTE: &str = "route";
+
+/// The ONNX opset the exports use.
+pub const ONNX_OPSET: i64 = 17;
+
+/// The symbolic name of the row dimension (`H`).
+const ROWS: &str = "rows";
+
+/// Which graph to export.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnnxVariant {
+    /// Router, then an `If` on the route running only the gathered chosen expert.
+    Top1,
+    /// All K experts evaluated, the chosen one's residual selected afterwards.
+    Dense,
+}
+
+impl OnnxVariant {
+    /// A short name for reports (`top1`, `dense`).
+    pub fn name(self) -> &'static str {
+        match self {
+            OnnxVariant::Top1 => "top1",
+            OnnxVariant::Dense => "dense",
+        }
+    }
+}
+
+/// Why REB weights could not be read for export.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    /// The file is not a valid REB (contract 1).
+    #[error("invalid REB: {0}")]
+    Load(#[from] LoadError),
+    /// A tensor the validated file names could not be read back from the container.
+    #[error("cannot read tensor `{name}` of the REB: {reason}")]
+    Tensor {
+        /// The tensor name.
+        name: String,
+        /// The container's message.
+        reason: String,
+    },
+}
+
+/// One expert's weights, PyTorch layout (`[out, in]`, row-major).
+struct ExpertWeights {
+    /// `[d_e, d]`.
+    gate: Vec<f32>,
+    /// `[d_e, d]`.
+    up: Vec<f32>,
+    /// `[d, d_e]`.
+    down: Vec<f32>,
+}
+
+/// The unpacked f32 weights of a validated REB, in contract 1 layout, for export.
+///
+/// [`Reb`] keeps only kernel-packed weights; this keeps the plain tensors.
+pub struct RebWeights {
+    dims: RebDims,
+    config: RebConfig,
+    norm_weight: Vec<f32>,
+    norm_bias: Vec<f32>,
+    /// `[K+1, d]`.
+    proj_weight: Vec<f32>,
+    proj_bias: Vec<f32>,
+    experts: Vec<ExpertWeights>,
+    /// `W_v` `[A, d]` and `b_v` `[A]`.
+    action_proj: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl RebWeights {
+    /// Reads the weights from the bytes of a REB file, after validating the whole file
+    /// with the loader ([`Reb::from_bytes`]); BF16/F16 weights are converted to f32.
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Self, ExportError> {
+        let reb = Reb::from_bytes(bytes)?;
+        let (dims, config) = (reb.dims(), reb.config());
+        drop(reb);
+        let file = SafeTensors::deserialize(bytes).map_err(|e| ExportError::Tensor {
+            name: String::new(),
+            reason: e.to_string(),
+        })?;
+        let take = |name: &str| -> Result<Vec<f32>, ExportError> {
+            let view = file.tensor(name).map_err(|e| ExportError::Tensor {
+                name: name.to_string(),
+                reason: e.to_string(),
+            })?;
+            Ok(decode_weights(name, view.dtype(), view.data())?)
+        };
+        let experts = (1..=dims.num_experts)
+            .map(|e| {
+                Ok(ExpertWeights {
+                    gate: take(&format!("experts.{e}.gate.weight"))?,
+                    up: take(&format!("experts.{e}.up.weight"))?,
+                    down: take(&format!("experts.{e}.down.weight"))?,
+                })
+            })
+            .collect::<Result<Vec<_>, ExportError>>()?;
+        let action_proj = match dims.action_dim {
+            0 => None,
+            _ => Some((take("action_proj.weight")?, take("action_proj.bias")?)),
+        };
+        Ok(Self {
+            dims,
+            config,
+            norm_weight: take("router.norm.weight")?,
+            norm_bias: take("router.norm.bias")?,
+            proj_weight: take("router.proj.weight")?,
+            proj_bias: take("router.proj.bias")?,
+            experts,
+            action_proj,
+        })
+    }
+
+    /// The dimensions of the REB.
+    pub fn dims(&self) -> RebDims {
+        self.dims
+    }
+
+    /// The metadata scalars (LayerNorm eps, residual scale).
+    pub fn config(&self) -> RebConfig {
+        self.config
+    }
+}
+
+/// The ONNX model (serialised `ModelProto`, IR 8, opset 17, f32) of the REB patch in
+/// `variant`; see the module documentation for its inputs, outputs and graph.
+pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
+    let RebDims {
+        hidden_dim: d,
+        expert_dim: d_e,
+        num_experts: k,
+        action_dim: a,
+    } = weights.dims;
+    let routes = k + 1;
+    let scale = weights.config.residual_scale;
+    let mut g = Graph::new(&format!("failpatch_reb_{}", variant.name()));
+    g.graph.input.push(value_info(
+        INPUT_HIDDEN,
+        DataType::Float,
+        &[Dim::Rows, Dim::Fixed(d)],
+    ));
+
+    // Steps 1-3: pool, LayerNorm, logits, softmax, Top-1 (first maximum wins).
+    g.init_f32("router.norm.weight", &[d], weights.norm_weight.clone());
+    g.init_f32("router.norm.bias", &[d], weights.norm_bias.clone());
+    g.init_f32(
+        "router.proj.weight_t",
+        &[d, routes],
+        transpose(&weights.proj_weight, routes, d),
+    );
+    g.init_f32("router.proj.bias", &[routes], weights.proj_bias.clone());
+    g.init_i64("shape_routes", &[1], &[routes as i64]);
+    g.init_i64("shape_scalar", &[0], &[]);
+    g.init_i64("zero_i64", &[], &[0]);
+    g.init_i64("one_i64", &[], &[1]);
+    g.node(
+        "ReduceMean",
+        &[INPUT_HIDDEN],
+        &["pooled"],
+        vec![attr_ints("axes", &[0]), attr_int("keepdims", 1)],
+    );
+    g.node(
+        "LayerNormalization",
+        &["pooled", "router.norm.weight", "router.norm.bias"],
+        &["normed"],
+        vec![
+            attr_int("axis", -1),
+            attr_float("epsilon", weights.config.layer_norm_eps),
+        ],
+    );
+    g.node(
+        "MatMul",
+        &["normed", "router.proj.weight_t"],
+        &["logits_raw"],
+        vec![],
+    );
+    g.node(
+        "Add",
+        &["logits_raw", "router.proj.bias"],
+        &["logits"],
+        vec![],
+    );
+    g.node(
+        "Softmax",
+        &["logits"],
+        &["probs_2d"],
+        vec![attr_int("axis", -1)],
+    );
+    g.node(
+        "Reshape",
+        &["probs_2d", "shape_routes"],
+        &[OUTPUT_PROBS],
+        vec![],
+    );
+    g.node(
+        "ArgMax",
+        &[OUTPUT_PROBS],
+        &[OUTPUT_ROUTE],
+        vec![
+            attr_int("axis", 0),
+            attr_int("keepdims", 1),
+            attr_int("select_last_index", 0),
+        ],
+    );
+    g.node("Reshape", &[OUTPUT_ROUTE, "shape_scalar"], &["r"], vec![]);
+    g.node("Greater", &["r", "zero_i64"], &["is_expert"], vec![]);
+    g.node("Sub", &["r", "one_i64"], &["r_minus_1"], vec![]);
+
+    // Step 4: the experts, stacked `[K, in, out]` for MatMul.
+    let stack = |part: fn(&ExpertWeights) -> &Vec<f32>, rows: usize, cols: usize| {
+        let mut out = Vec::with_capacity(k * rows * cols);
+        for e in &weights.experts {
+            out.extend(transpose(part(e), rows, cols));
+        }
+        out
+    };
+    g.init_f32("experts.gate_t", &[k, d, d_e], stack(|e| &e.gate, d_e, d));
+    g.init_f32("experts.up_t", &[k, d, d_e], stack(|e| &e.up, d_e, d));
+    g.init_f32("experts.down_t", &[k, d_e, d], stack(|e| &e.down, d, d_e));
+    if scale != 1.0 {
+        g.init_f32("residual_scale", &[], vec![scale]);
+    }
+    match variant {
+        OnnxVariant::Top1 => {
+            let mut then = Graph::new("expert_branch");
+            for (stacked, chosen) in [
+                ("experts.gate_t", "expert.gate_t"),
+                ("experts.up_t", "expert.up_t"),
+                ("experts.down_t", "expert.down_t"),
+            ] {
+                then.node(
+                    "Gather",
+                    &[stacked, "r_minus_1"],
+                    &[chosen],
+                    vec![attr_int("axis", 0)],
+                );
+            }
+            swiglu_residual(
+                &mut then,
+                ["expert.gate_t", "expert.up_t", "expert.down_t"],
+                "expert.",
+                scale,
+                "expert.z_patched",
+            );
+            then.graph.output.push(value_info(
+                "expert.z_patched",
+                DataType::Float,
+                &[Dim::Rows, Dim::Fixed(d)],
+            ));
+            let mut null = Graph::new("null_branch");
+            null.node("Identity", &[INPUT_HIDDEN], &["null.z_patched"], vec![]);
+            null.graph.output.push(value_info(
+                "null.z_patched",
+                DataType::Float,
+                &[Dim::Rows, Dim::Fixed(d)],
+            ));
+            g.node(
+                "If",
+                &["is_expert"],
+                &[OUTPUT_PATCHED],
+                vec![
+                    attr_graph("then_branch", then.graph),
+                    attr_graph("else_branch", null.graph),
+                ],
+            );
+        }
+        OnnxVariant::Dense => {
+            g.node("Max", &["r_minus_1", "zero_i64"], &["expert_index"], vec![]);
+            swiglu_all_then_select(&mut g, scale);
+            g.node(
+                "Where",
+                &["is_expert", "dense.z_patched", INPUT_HIDDEN],
+                &[OUTPUT_PATCHED],
+                vec![],
+            );
+        }
+    }
+
+    // Step 5: v = Z' W_v^T + b_v.
+    if let Some((w_v, b_v)) = &weights.action_proj {
+        g.init_f32("action_proj.weight_t", &[d, a], transpose(w_v, a, d));
+        g.init_f32("action_proj.bias", &[a], b_v.clone());
+        g.node(
+            "MatMul",
+            &[OUTPUT_PATCHED, "action_proj.weight_t"],
+            &["action_raw"],
+            vec![],
+        );
+        g.node(
+            "Add",
+            &["action_raw", "action_proj.bias"],
+            &[OUTPUT_ACTION],
+            vec![],
+        );
+        g.graph.output.push(value_info(
+            OUTPUT_ACTION,
+            DataType::Float,
+            &[Dim::Rows, Dim::Fixed(a)],
+        ));
+    }
+    g.graph.output.push(value_info(
+        OUTPUT_PATCHED,
+        DataType::Float,
+        &[Dim::Rows, Dim::Fixed(d)],
+    ));
+    g.graph.output.push(value_info(
+        OUTPUT_PROBS,
+        DataType::Float,
+        &[Dim::Fixed(routes)],
+    ));
+    g.graph
+        .output
+        .push(value_info(OUTPUT_ROUTE, DataType::Int64, &[Dim::Fixed(1)]));
+    ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: ONNX_OPSET,
+        }],
+        producer_name: "failpatch".into(),
+        producer_version: crate::VERSION.into(),
+        graph: Some(g.graph),
+        ..Default::default()
+    }
+    .encode_to_vec()
+}
+
+/// `out = Z + s * W_down^T [SiLU(Z W_gate^T) * (Z W_up^T)]` for one expert whose
+/// transposed weights are the tensors `w = [gate_t, up_t, down_t]`.
+fn swiglu_residual(g: &mut Graph, w: [&str; 3], prefix: &str, scale: f32, out: &str) {
+    let name = |s: &str| format!("{prefix}{s}");
+    let (gate, up, sig, silu, act, delta) = (
+        name("gate"),
+        name("up"),
+        name("gate_sigmoid"),
+        name("gate_silu"),
+        name("act"),
+        name("delta"),
+    );
+    g.node("MatMul", &[INPUT_HIDDEN, w[0]], &[&gate], vec![]);
+    g.node("MatMul", &[INPUT_HIDDEN, w[1]], &[&up], vec![]);
+    g.node("Sigmoid", &[&gate], &[&sig], vec![]);
+    g.node("Mul", &[&gate, &sig], &[&silu], vec![]);
+    g.node("Mul", &[&silu, &up], &[&act], vec![]);
+    g.node("MatMul", &[&act, w[2]], &[&delta], vec![]);
+    let delta = scaled(g, &delta, prefix, scale);
+    g.node("Add", &[INPUT_HIDDEN, &delta], &[out], vec![]);
+}
+
+/// The dense experts: every expert on every row (`[K, rows, .]`), then the residual of
+/// expert `expert_index` gathered into `dense.z_patched`.
+fn swiglu_all_then_select(g: &mut Graph, scale: f32) {
+    g.node(
+        "MatMul",
+        &[INPUT_HIDDEN, "experts.gate_t"],
+        &["dense.gate"],
+        vec![],
+    );
+    g.node(
+        "MatMul",
+        &[INPUT_HIDDEN, "experts.up_t"],
+        &["dense.up"],
+        vec![],
+    );
+    g.node("Sigmoid", &["dense.gate"], &["dense.gate_sigmoid"], vec![]);
+    g.node(
+        "Mul",
+        &["dense.gate", "dense.gate_sigmoid"],
+        &["dense.gate_silu"],
+        vec![],
+    );
+    g.node(
+        "Mul",
+        &["dense.gate_silu", "dense.up"],
+        &["dense.act"],
+        vec![],
+    );
+    g.node(
+        "MatMul",
+        &["dense.act", "experts.down_t"],
+        &["dense.delta_all"],
+        vec![],
+    );
+    g.node(
+        "Gather",
+        &["dense.delta_all", "expert_index"],
+        &["dense.delta"],
+        vec![attr_int("axis", 0)],
+    );
+    let delta = scaled(g, "dense.delta", "dense.", scale);
+    g.node("Add", &[INPUT_HIDDEN, &delta], &["dense.z_patched"], vec![]);
+}
+
+/// `s * delta` (no node when `s == 1`, so the sum stays bit-identical to `Z + dZ`).
+fn scaled(g: &mut Graph, delta: &str, prefix: &str, scale: f32) -> String {
+    if scale == 1.0 {
+        return delta.to_string();
+    }
+    let out = format!("{prefix}delta_scaled");
+    g.node("Mul", &[delta, "residual_scale"], &[&out], vec![]);
+    out
+}
+
+/// Row-major `[rows, cols]` to row-major `[cols, rows]`.
+fn transpose(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    debug_assert_eq!(values.len(), rows * cols);
+    let mut out = vec![0.0; values.len()];
+    for (r, row) in values.chunks_exact(cols).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            out[c * rows + r] = v;
+        }
+    }
+    out
+}
+
+/// A graph under construction: nodes, initializers, inputs and outputs.
+struct Graph {
+    graph: GraphProto,
+}
+
+impl Graph {
+    fn new(name: &str) -> Self {
+        Self {
+            graph: GraphProto {
+                name: name.into(),
+                ..Default::default()
+            },
+        }
+    }
+
+    fn node(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        outputs: &[&str],
+        attribute: Vec<AttributeProto>,
+    ) {
+        let name = format!("{op}_{}", self.graph.node.len());
+        self.graph.node.push(NodeProto {
+            name,
+            op_type: op.into(),
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: outputs.iter().map(|s| s.to_string()).collect(),
+            attribute,
+            ..Default::default()
+        });
+    }
+
+    fn init_f32(&mut self, name: &str, dims: &[usize], values: Vec<f32>) {
+        debug_assert_eq!(dims.iter().product::<usize>(), values.len());
+        self.graph.initializer.push(TensorProto {
+            name: name.into(),
+            dims: dims.iter().map(|&x| x as i64).collect(),
+            data_type: DataType::Float as i32,
+            float_data: values,
+            ..Default::default()
+        });
+    }
+
+    fn init_i64(&mut self, name: &str, dims: &[usize], values: &[i64]) {
+        self.graph.initializer.push(TensorProto {
+            name: name.into(),
+            dims: dims.iter().map(|&x| x as i64).collect(),
+            data_type: DataType::Int64 as i32,
+            int64_data: values.to_vec(),
+            ..Default::default()
+        });
+    }
+}
+
+fn attr_int(name: &str, i: i64) -> AttributeProto {
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Int as i32,
+        i,
+        ..Default::default()
+    }
+}
+
+fn attr_ints(name: &str, ints: &[i64]) -> AttributeProto {
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Ints as i32,
+        ints: ints.to_vec(),
+        ..Default::default()
+    }
+}
+
+fn attr_float(name: &str, f: f32) -> AttributeProto {
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Float as i32,
+        f,
+        ..Default::default()
+    }
+}
+
+fn attr_graph(name: &str, g: GraphProto) -> AttributeProto {
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Graph as i32,
+        g: Some(g),
+        ..Default::default()
+    }
+}
+
+/// One dimension of a value info.
+enum Dim {
+    Fixed(usize),
+    /// The symbolic row count.
+    Rows,
+}
+
+fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoProto {
+    let dim = dims
+        .iter()
+        .map(|x| tensor_shape_proto::Dimension {
+            value: Some(match x {
+                Dim::Fixed(n) => tensor_shape_proto::dimension::Value::DimValue(*n as i64),
+                Dim::Rows => tensor_shape_proto::dimension::Value::DimParam(ROWS.into()),
+            }),
+            ..Default::default()
+        })
+        .collect();
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: elem as i32,
+                shape: Some(TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reb::InitOptions;
+
+    fn small() -> RebWeights {
+        let options = InitOptions {
+            hidden_dim: 16,
+            expert_dim: 8,
+            num_experts: 3,
+            action_dim: 4,
+            ..InitOptions::default()
+        };
+        RebWeights::from_safetensors(&options.to_bytes().unwrap()).unwrap()
+    }
+
+    #[test]
+    fn exports_decode_with_the_documented_interface() {
+        let weights = small();
+        for variant in [OnnxVariant::Top1, OnnxVariant::Dense] {
+            let model = ModelProto::decode(&export_reb_onnx(&weights, variant)[..]).unwrap();
+            assert_eq!(model.opset_import[0].version, ONNX_OPSET);
+            let graph = model.graph.unwrap();
+            let inputs: Vec<_> = graph.input.iter().map(|i| i.name.as_str()).collect();
+            assert_eq!(inputs, [INPUT_HIDDEN]);
+            let outputs: Vec<_> = graph.output.iter().map(|o| o.name.as_str()).collect();
+            assert_eq!(
+                outputs,
+                [OUTPUT_ACTION, OUTPUT_PATCHED, OUTPUT_PROBS, OUTPUT_ROUTE]
+            );
+            let ops: Vec<_> = graph.node.iter().map(|n| n.op_type.as_str()).collect();
+            assert_eq!(ops.contains(&"If"), variant == OnnxVariant::Top1);
+            assert_eq!(ops.contains(&"Where"), variant == OnnxVariant::Dense);
+        }
+    }
+
+    #[test]
+    fn transposes_row_major() {
+        assert_eq!(
+            transpose(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 2, 3),
+            [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]
+        );
+    }
+
+    #[test]
+    fn invalid_files_are_typed_errors() {
+        assert!(matches!(
+            RebWeights::from_safetensors(b"not a file"),
+            Err(ExportError::Load(_))
+        ));
+    }
+}
