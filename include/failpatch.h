@@ -4,7 +4,8 @@
  * Conventions: every fallible function returns fp_status and writes its outputs only
  * on success; fp_last_error() gives the message of the last failure on this thread;
  * each _load/_new has a _free, and _free(NULL) is a no-op. fp_reb is immutable and
- * thread-safe; fp_patcher, fp_policy and fp_controller belong to one thread at a time. */
+ * thread-safe; fp_patcher, fp_policy, fp_controller, fp_shm_client and
+ * fp_shm_chunk_subscriber belong to one thread at a time. */
 
 #ifndef FAILPATCH_H
 #define FAILPATCH_H
@@ -145,6 +146,16 @@ struct fp_policy;
  * A loaded REB (immutable; thread-safe).
  */
 struct fp_reb;
+
+/**
+ * A subscriber of an action-chunk service (contract 3; one thread at a time).
+ */
+struct fp_shm_chunk_subscriber;
+
+/**
+ * A client of a patch sidecar's service (contract 3; one thread at a time).
+ */
+struct fp_shm_client;
 
 /**
  * Dimensions of a REB.
@@ -292,6 +303,11 @@ struct fp_controller_options {
    * For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
    */
   const char *plugin;
+  /**
+   * Action-chunk service (contract 3, e.g. "failpatch/actions") on which the inference
+   * thread publishes every chunk it produces (NUL-terminated); NULL = don't publish.
+   */
+  const char *chunk_service;
 };
 
 /**
@@ -334,6 +350,57 @@ struct fp_controller_stats {
    * Valid entries in `last_routes`.
    */
   size_t last_routes_len;
+};
+
+/**
+ * Header of one published action chunk: contract 3's `failpatch::ActionChunk`, field
+ * for field (the actions themselves are `rows * action_dim` floats, row-major).
+ */
+struct fp_action_chunk {
+  /**
+   * Wire version (1).
+   */
+  uint32_t version;
+  /**
+   * Reserved, 0.
+   */
+  uint32_t flags;
+  /**
+   * Publisher's sequence number (one per chunk, from 0).
+   */
+  uint64_t seq;
+  /**
+   * Episode id.
+   */
+  uint64_t episode;
+  /**
+   * Chunk index within the episode.
+   */
+  uint32_t chunk;
+  /**
+   * Rows (H).
+   */
+  uint32_t rows;
+  /**
+   * Robot action dims per row.
+   */
+  uint32_t action_dim;
+  /**
+   * Rows the controller executes before replanning.
+   */
+  uint32_t n_exec;
+  /**
+   * Route per denoising step (first N valid; 255 past N).
+   */
+  uint8_t routes[16];
+  /**
+   * CLOCK_MONOTONIC ns when the observation was taken.
+   */
+  uint64_t t_obs_ns;
+  /**
+   * CLOCK_MONOTONIC ns when the chunk was ready.
+   */
+  uint64_t t_ready_ns;
 };
 
 #ifdef __cplusplus
@@ -433,14 +500,16 @@ enum fp_status fp_policy_infer(struct fp_policy *policy,
 
 /**
  * Default controller options: the manifest's n_exec, lead 5 ticks, no blending, seed 0,
- * tract.
+ * tract, no chunk publishing.
  */
 struct fp_controller_options fp_controller_options_default(void);
 
 /**
  * Starts a controller on the policy in `policy_dir`, patched by `reb` (may be NULL for
  * the base policy). `options` may be NULL for the defaults. The controller runs
- * inference on its own thread; one thread ticks it.
+ * inference on its own thread; one thread ticks it. With `options.chunk_service` set,
+ * that thread also publishes every chunk on the action-chunk service (contract 3); a
+ * service that cannot be opened fails the call with `FP_STATUS_INVALID_ARGUMENT`.
  */
 enum fp_status fp_controller_new(const char *policy_dir,
                                  const struct fp_reb *reb,
@@ -475,6 +544,77 @@ enum fp_status fp_controller_tick(struct fp_controller *controller,
 enum fp_status fp_controller_stats(const struct fp_controller *controller,
                                    struct fp_controller_stats *out);
 
+/**
+ * Opens the patch service `service` of a running `failpatch sidecar` (contract 3, e.g.
+ * "failpatch/patch") for requests of up to `max_rows` rows of `dim` values (`dim` must
+ * be the sidecar's REB hidden width). `FP_STATUS_UNAVAILABLE` when no sidecar has
+ * created the service (retry later: the sidecar may still be starting). One thread at a
+ * time; free with `fp_shm_client_free`.
+ */
+enum fp_status fp_shm_client_open(const char *service,
+                                  size_t max_rows,
+                                  size_t dim,
+                                  struct fp_shm_client **out);
+
+/**
+ * Closes a patch-service client (NULL is a no-op).
+ */
+void fp_shm_client_free(struct fp_shm_client *client);
+
+/**
+ * Sends `rows` x `dim` hidden states (row-major; `dim` as opened) to the sidecar and
+ * waits at most `deadline_ns` nanoseconds from the call for its answer. On success
+ * writes v (`rows * A` floats, A = the sidecar's REB action width; `action_out` may be
+ * NULL only with `action_len` 0, for a REB without action_proj) to `action_out`, Z'
+ * (`rows * dim`) to `hidden_out` when it is not NULL (NULL/0 = not requested), and the
+ * route to `info_out` (may be NULL). This layer allocates nothing on success or on a
+ * timeout; iceoryx2 0.10 makes one small allocation per request (its loan).
+ *
+ * `FP_STATUS_TIMEOUT`: no answer before the deadline (the sidecar is busy, gone or
+ * restarting); keep the unpatched result. A request the sidecar rejects returns the
+ * sidecar's status (e.g. `FP_STATUS_NON_FINITE` for NaN/Inf hidden states); an
+ * `action_len` that is not `rows * A` is `FP_STATUS_INVALID_ARGUMENT` (known only once
+ * the answer arrives). On every error nothing is written. A sidecar that restarts is
+ * picked up again by the same client.
+ */
+enum fp_status fp_shm_client_patch(struct fp_shm_client *client,
+                                   const float *hidden,
+                                   size_t rows,
+                                   size_t dim,
+                                   uint64_t deadline_ns,
+                                   float *action_out,
+                                   size_t action_len,
+                                   float *hidden_out,
+                                   size_t hidden_len,
+                                   struct fp_patch_info *info_out);
+
+/**
+ * Subscribes to the action-chunk service `service` (contract 3, e.g.
+ * "failpatch/actions"), creating it when no publisher has yet, so it may start first.
+ * Chunks published before the subscriber exists are not delivered. One thread at a
+ * time; free with `fp_shm_chunk_subscriber_free`.
+ */
+enum fp_status fp_shm_chunk_subscriber_open(const char *service,
+                                            struct fp_shm_chunk_subscriber **out);
+
+/**
+ * Closes a chunk subscriber (NULL is a no-op).
+ */
+void fp_shm_chunk_subscriber_free(struct fp_shm_chunk_subscriber *subscriber);
+
+/**
+ * Waits up to `timeout_ns` nanoseconds (0 = just look) for the next chunk. On success
+ * writes its header to `header_out` and its `rows * action_dim` actions (row-major) to
+ * the front of `actions_out`, which holds `actions_len` floats. `FP_STATUS_TIMEOUT` when
+ * no chunk arrived; a chunk larger than `actions_len` is dropped with
+ * `FP_STATUS_INVALID_ARGUMENT`. On every error nothing is written.
+ */
+enum fp_status fp_shm_chunk_subscriber_receive(struct fp_shm_chunk_subscriber *subscriber,
+                                               uint64_t timeout_ns,
+                                               float *actions_out,
+                                               size_t actions_len,
+                                               struct fp_action_chunk *header_out);
+
 #ifdef __cplusplus
 }  // extern "C"
 #endif  // __cplusplus
@@ -493,6 +633,9 @@ typedef struct fp_reb fp_reb;
 typedef struct fp_patcher fp_patcher;
 typedef struct fp_policy fp_policy;
 typedef struct fp_controller fp_controller;
+typedef struct fp_shm_client fp_shm_client;
+typedef struct fp_shm_chunk_subscriber fp_shm_chunk_subscriber;
+typedef struct fp_action_chunk fp_action_chunk;
 typedef struct fp_patch_info fp_patch_info;
 typedef struct fp_tensor fp_tensor;
 typedef struct fp_policy_options fp_policy_options;

@@ -3,8 +3,11 @@
 //! `include/failpatch.h`, linked with `libfailpatch.so` and once with `libfailpatch.a`,
 //! run plainly, under AddressSanitizer + UndefinedBehaviorSanitizer + LeakSanitizer and
 //! under valgrind; the pkg-config and CMake packages (`pkgconfig/`, `cmake/`,
-//! `scripts/install-c-sdk.sh`); and `examples/cpp_controller` on the pi0.5-shaped test
-//! policy at 50 Hz with zero deadline misses.
+//! `scripts/install-c-sdk.sh`); `examples/cpp_controller` on the pi0.5-shaped test
+//! policy at 50 Hz with zero deadline misses; and `tests/c/test_shm.cpp` (C++17, plain
+//! and under the sanitizers) against a real `failpatch sidecar` child process that this
+//! harness kills with SIGKILL and restarts while the program runs, plus a check that
+//! `fp_shm_client_patch` allocates nothing, served or timed out.
 //!
 //! The test builds what it needs itself (`cargo build -p failpatch --lib --bin
 //! failpatch`; cargo releases its build lock before it runs the tests, so this nested
@@ -20,11 +23,43 @@
 //! otherwise, unless `FAILPATCH_REQUIRE_TOOLS=1` (set by scripts/test.sh) makes a missing
 //! tool a failure. `CC` and `CXX` override the compilers.
 
-use std::io::Read;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{mpsc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
+
+/// Counts the heap allocations of each thread (for `fp_shm_client_patch`, called from
+/// Rust below); otherwise the system allocator.
+struct Counting;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator; only adds a thread-local counter.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(Cell::get)
+}
 
 /// The tests of this file run one at a time: they are CPU-heavy (2 cores are common in
 /// CI) and one of them measures deadlines.
@@ -575,6 +610,11 @@ fn valgrind(cmd_args: &[String], exe: &Path) -> Command {
         "--errors-for-leak-kinds=definite,indirect",
         "--quiet",
     ])
+    // Only Rust std's per-thread handle of the main thread (see the file).
+    .arg(format!(
+        "--suppressions={}",
+        env().root.join("tests/c/valgrind.supp").display()
+    ))
     .arg(exe)
     .args(cmd_args);
     cmd
@@ -1000,4 +1040,330 @@ fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
         );
     }
     let _ = std::fs::remove_file(env.path("reb1024.safetensors"));
+}
+
+/// The CLI as a hard link (a copy where linking fails) in the data directory: a cargo
+/// build elsewhere that replaces `target/<profile>/failpatch` while a test runs cannot
+/// make a sidecar restart miss the binary or start a different build.
+fn sidecar_binary(env: &Env) -> &'static Path {
+    static BINARY: OnceLock<PathBuf> = OnceLock::new();
+    BINARY.get_or_init(|| {
+        let link = env.path("failpatch-sidecar");
+        let _ = std::fs::remove_file(&link);
+        if std::fs::hard_link(&env.cli, &link).is_err() {
+            std::fs::copy(&env.cli, &link).expect("copy the failpatch CLI");
+        }
+        link
+    })
+}
+
+/// A `failpatch sidecar` child process; killed (SIGKILL) when dropped.
+struct SidecarProcess {
+    child: Option<Child>,
+}
+
+impl SidecarProcess {
+    /// Starts `failpatch sidecar --reb REB --service SERVICE --max-rows 50`, appending its
+    /// stderr to `log`. Does not wait for it to serve (clients retry).
+    fn start(env: &Env, service: &str, log: &Path) -> Self {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .expect("open the sidecar log");
+        let child = Command::new(sidecar_binary(env))
+            .arg("sidecar")
+            .arg("--reb")
+            .arg(env.path("reb.safetensors"))
+            .args(["--service", service, "--max-rows", "50"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(log))
+            .spawn()
+            .expect("spawn failpatch sidecar");
+        SidecarProcess { child: Some(child) }
+    }
+
+    /// SIGKILL, then reaps it.
+    fn kill(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+
+    /// SIGTERM (a clean shutdown that removes its iceoryx2 resources); SIGKILL after 20 s.
+    fn stop(mut self) -> Option<ExitStatus> {
+        let mut child = self.child.take()?;
+        let _ = Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status();
+        let began = Instant::now();
+        while began.elapsed() < Duration::from_secs(20) {
+            if let Ok(Some(status)) = child.try_wait() {
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+        None
+    }
+}
+
+impl Drop for SidecarProcess {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Service names unique to this run (pid) and `what`.
+fn shm_services(what: &str) -> (String, String) {
+    let base = format!("failpatch-c-abi-{}-{what}", std::process::id());
+    (format!("{base}/patch"), format!("{base}/actions"))
+}
+
+/// Runs `tests/c/test_shm.cpp` built as `exe` against a sidecar this harness starts,
+/// kills (SIGKILL) and restarts when the program asks ("fp-test: kill-sidecar" /
+/// "fp-test: restart-sidecar" on its stdout, answered with "done" on its stdin).
+fn run_shm_program(env: &Env, exe: &Path, name: &str, sanitized: bool, limit: Duration) -> Run {
+    let tag = if sanitized { "asan" } else { "plain" };
+    let (service, chunk_service) = shm_services(tag);
+    let log = env.path(&format!("sidecar-{tag}.log"));
+    let _ = std::fs::remove_file(&log);
+    let mut sidecar = SidecarProcess::start(env, &service, &log);
+    let mut cmd = Command::new(exe);
+    cmd.arg(env.path("reb.safetensors"))
+        .arg(&service)
+        .arg(&chunk_service)
+        .arg(env.path("small"))
+        .arg(env.path("reb_policy.safetensors"))
+        .arg(&env.data)
+        .arg(sidecar_binary(env));
+    if sanitized {
+        sanitizer_env(&mut cmd);
+    }
+    let began = Instant::now();
+    let mut child = cmd
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("spawn {cmd:?}: {e}"));
+    let mut stdin = child.stdin.take().unwrap();
+    let (lines_tx, lines) = mpsc::channel::<String>();
+    let out = child.stdout.take().unwrap();
+    let out_thread = std::thread::spawn(move || {
+        for line in BufReader::new(out).lines() {
+            let Ok(line) = line else { break };
+            if lines_tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut err = child.stderr.take().unwrap();
+    let err_thread = std::thread::spawn(move || {
+        let mut bytes = Vec::new();
+        let _ = err.read_to_end(&mut bytes);
+        String::from_utf8_lossy(&bytes).into_owned()
+    });
+    let mut stdout = String::new();
+    let mut requests = Vec::new();
+    let mut timed_out = false;
+    loop {
+        let left = limit.saturating_sub(began.elapsed());
+        let line = match lines.recv_timeout(left) {
+            Ok(line) => line,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                timed_out = true;
+                let _ = child.kill();
+                break;
+            }
+        };
+        stdout.push_str(&line);
+        stdout.push('\n');
+        let Some(request) = line.strip_prefix("fp-test: ") else {
+            continue;
+        };
+        let t = Instant::now();
+        match request {
+            "kill-sidecar" => sidecar.kill(),
+            "restart-sidecar" => sidecar = SidecarProcess::start(env, &service, &log),
+            other => panic!("{name} asked for {other:?}"),
+        }
+        eprintln!(
+            "c_abi: {name}: {request} after {:.1} s (took {:.0} ms)",
+            began.elapsed().as_secs_f64(),
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        requests.push(request.to_string());
+        // A program that died no longer reads: its exit status tells.
+        let _ = stdin.write_all(b"done\n").and_then(|()| stdin.flush());
+    }
+    drop(stdin);
+    let status = child.wait().expect("wait for the test program");
+    let _ = out_thread.join();
+    let run = Run {
+        ok: status.success(),
+        code: status.code(),
+        stdout,
+        stderr: err_thread.join().unwrap(),
+        secs: began.elapsed().as_secs_f64(),
+    };
+    let stopped = sidecar.stop();
+    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        !timed_out,
+        "{name} did not finish within {limit:?}: {}\n--- sidecar log\n{log_text}",
+        run.text()
+    );
+    assert!(
+        run.ok && run.stdout.contains(" checks, 0 failures"),
+        "{name} failed: {}\n--- sidecar log\n{log_text}",
+        run.text()
+    );
+    assert_eq!(
+        requests,
+        ["kill-sidecar", "restart-sidecar"],
+        "{name}: {}",
+        run.text()
+    );
+    // The restarted sidecar shuts down cleanly on SIGTERM.
+    assert!(
+        stopped.is_some_and(|s| s.success()),
+        "the restarted sidecar did not stop cleanly on SIGTERM ({stopped:?}):\n{log_text}"
+    );
+    eprintln!("c_abi: {name}: ok in {:.1} s", run.secs);
+    eprint!("{}", run.stdout);
+    run
+}
+
+#[test]
+fn shm_cpp_test_passes_against_a_sidecar_that_is_killed_and_restarted() {
+    let _serial = serial();
+    let env = env();
+    let exe = build(env, "test_shm.cpp", "test_shm", Link::Shared);
+    run_shm_program(env, &exe, "test_shm", false, Duration::from_secs(300));
+}
+
+#[test]
+fn shm_cpp_test_is_clean_under_asan_ubsan_and_lsan() {
+    let _serial = serial();
+    let env = env();
+    let exe = build(env, "test_shm.cpp", "test_shm_asan", Link::Sanitized);
+    let r = run_shm_program(
+        env,
+        &exe,
+        "test_shm (ASan+UBSan+LSan)",
+        true,
+        Duration::from_secs(300),
+    );
+    assert!(!r.stderr.contains("Sanitizer"), "{}", r.text());
+}
+
+/// `fp_shm_client_patch` adds no heap allocation of its own, served or timed out (the
+/// real-time rules of DESIGN.md); called from Rust so that the counting allocator above
+/// sees libfailpatch's allocations. iceoryx2 0.10 itself makes one per request: every
+/// loan (`Client::loan_slice_uninit`) wraps the chunk's shared state in an `Rc`
+/// (`ChunkMutSharedState::new`), so one allocation per call is the floor today.
+#[test]
+fn shm_client_patch_allocates_only_iceoryx2s_loan() {
+    use failpatch::ffi::{
+        fp_patch_info, fp_shm_client, fp_shm_client_free, fp_shm_client_open, fp_shm_client_patch,
+        fp_status,
+    };
+    let _serial = serial();
+    let env = env();
+    let (service, _) = shm_services("alloc");
+    let log = env.path("sidecar-alloc.log");
+    let _ = std::fs::remove_file(&log);
+    let mut sidecar = SidecarProcess::start(env, &service, &log);
+    let name = std::ffi::CString::new(service.clone()).unwrap();
+    let (rows, dim, a) = (8usize, 64usize, 6usize);
+    let mut client: *mut fp_shm_client = std::ptr::null_mut();
+    let began = Instant::now();
+    loop {
+        // SAFETY: valid NUL-terminated name and out pointer.
+        let st = unsafe { fp_shm_client_open(name.as_ptr(), 50, dim, &mut client) };
+        if st == fp_status::FP_STATUS_OK {
+            break;
+        }
+        assert_eq!(st, fp_status::FP_STATUS_UNAVAILABLE);
+        assert!(
+            began.elapsed() < Duration::from_secs(60),
+            "the sidecar did not come up: {}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let hidden: Vec<f32> = (0..rows * dim)
+        .map(|i| ((i * 7) % 13) as f32 / 10.0 - 0.6)
+        .collect();
+    let mut action = vec![0.0f32; rows * a];
+    let mut patched = vec![0.0f32; rows * dim];
+    let mut info = fp_patch_info {
+        route: 0,
+        num_routes: 0,
+        probs: [0.0; 16],
+    };
+    let mut patch = |deadline_ns: u64| -> fp_status {
+        // SAFETY: every buffer holds the length passed with it.
+        unsafe {
+            fp_shm_client_patch(
+                client,
+                hidden.as_ptr(),
+                rows,
+                dim,
+                deadline_ns,
+                action.as_mut_ptr(),
+                action.len(),
+                patched.as_mut_ptr(),
+                patched.len(),
+                &mut info,
+            )
+        }
+    };
+    // Warm up (the sidecar may still be creating its server port).
+    let mut served = 0;
+    while served < 10 {
+        match patch(200_000_000) {
+            fp_status::FP_STATUS_OK => served += 1,
+            fp_status::FP_STATUS_TIMEOUT => {}
+            other => panic!("warm-up patch: {other:?}"),
+        }
+        assert!(began.elapsed() < Duration::from_secs(60), "never served");
+    }
+    let before = allocations();
+    for _ in 0..200 {
+        assert_eq!(patch(2_000_000_000), fp_status::FP_STATUS_OK);
+    }
+    let served_allocs = allocations() - before;
+
+    sidecar.kill();
+    assert_eq!(patch(50_000_000), fp_status::FP_STATUS_TIMEOUT);
+    let before = allocations();
+    for _ in 0..5 {
+        assert_eq!(patch(50_000_000), fp_status::FP_STATUS_TIMEOUT);
+    }
+    let timeout_allocs = allocations() - before;
+    // SAFETY: opened above, freed once.
+    unsafe { fp_shm_client_free(client) };
+    // A successor removes what the killed sidecar left in /dev/shm, then stops cleanly.
+    let successor = SidecarProcess::start(env, &service, &log);
+    std::thread::sleep(Duration::from_millis(500));
+    let _ = successor.stop();
+    eprintln!(
+        "c_abi: fp_shm_client_patch: {served_allocs} allocations in 200 served calls, \
+         {timeout_allocs} in 5 timeouts (iceoryx2's loan: 1 per call)"
+    );
+    // At most iceoryx2's one per request; a lower count (a newer iceoryx2) is welcome.
+    assert!(
+        served_allocs <= 200,
+        "{served_allocs} allocations in 200 served calls: more than iceoryx2's loan"
+    );
+    assert!(
+        timeout_allocs <= 5,
+        "{timeout_allocs} allocations in 5 timed-out calls: more than iceoryx2's loan"
+    );
 }

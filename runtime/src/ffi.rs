@@ -7,7 +7,8 @@
 //! `_free` (`_free(NULL)` is a no-op); every fallible function returns `fp_status` and
 //! writes its outputs only on success. Thread safety: `fp_reb` is immutable and may be
 //! shared between threads; `fp_patcher`, `fp_policy` and `fp_controller` hold scratch
-//! buffers and belong to one thread at a time.
+//! buffers and belong to one thread at a time, and so do the shared-memory handles
+//! `fp_shm_client` and `fp_shm_chunk_subscriber` (iceoryx2 ports).
 #![allow(non_camel_case_types)]
 #![allow(clippy::missing_safety_doc)]
 
@@ -15,10 +16,12 @@ use crate::backend::BackendKind;
 use crate::controller::{Controller, ControllerOptions, TickStatus};
 use crate::policy::{ElemType, Noise, Observation, Policy, PolicyError, TensorData};
 use crate::reb::{LoadError, PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
+use crate::shm::{ActionChunk, ChunkSubscriber, ShmClient, ShmError};
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
+use std::time::Duration;
 
 /// Result of every fallible call. Values are stable: they never change meaning, and
 /// retired values stay reserved.
@@ -191,6 +194,9 @@ pub struct fp_controller_options {
     pub backend: fp_backend,
     /// For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
     pub plugin: *const c_char,
+    /// Action-chunk service (contract 3, e.g. "failpatch/actions") on which the inference
+    /// thread publishes every chunk it produces (NUL-terminated); NULL = don't publish.
+    pub chunk_service: *const c_char,
 }
 
 /// Where a tick's action came from.
@@ -249,18 +255,103 @@ pub struct fp_controller {
     controller: Controller,
 }
 
+/// Header of one published action chunk: contract 3's `failpatch::ActionChunk`, field
+/// for field (the actions themselves are `rows * action_dim` floats, row-major).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct fp_action_chunk {
+    /// Wire version (1).
+    pub version: u32,
+    /// Reserved, 0.
+    pub flags: u32,
+    /// Publisher's sequence number (one per chunk, from 0).
+    pub seq: u64,
+    /// Episode id.
+    pub episode: u64,
+    /// Chunk index within the episode.
+    pub chunk: u32,
+    /// Rows (H).
+    pub rows: u32,
+    /// Robot action dims per row.
+    pub action_dim: u32,
+    /// Rows the controller executes before replanning.
+    pub n_exec: u32,
+    /// Route per denoising step (first N valid; 255 past N).
+    pub routes: [u8; 16],
+    /// CLOCK_MONOTONIC ns when the observation was taken.
+    pub t_obs_ns: u64,
+    /// CLOCK_MONOTONIC ns when the chunk was ready.
+    pub t_ready_ns: u64,
+}
+
+impl From<ActionChunk> for fp_action_chunk {
+    fn from(h: ActionChunk) -> Self {
+        fp_action_chunk {
+            version: h.version,
+            flags: h.flags,
+            seq: h.seq,
+            episode: h.episode,
+            chunk: h.chunk,
+            rows: h.rows,
+            action_dim: h.action_dim,
+            n_exec: h.n_exec,
+            routes: h.routes,
+            t_obs_ns: h.t_obs_ns,
+            t_ready_ns: h.t_ready_ns,
+        }
+    }
+}
+
+// fp_action_chunk is the wire header's exact layout (a C reader may memcpy one into it).
+const _: () = {
+    use std::mem::{align_of, offset_of, size_of};
+    assert!(size_of::<fp_action_chunk>() == size_of::<ActionChunk>());
+    assert!(align_of::<fp_action_chunk>() == align_of::<ActionChunk>());
+    assert!(offset_of!(fp_action_chunk, seq) == offset_of!(ActionChunk, seq));
+    assert!(offset_of!(fp_action_chunk, episode) == offset_of!(ActionChunk, episode));
+    assert!(offset_of!(fp_action_chunk, chunk) == offset_of!(ActionChunk, chunk));
+    assert!(offset_of!(fp_action_chunk, n_exec) == offset_of!(ActionChunk, n_exec));
+    assert!(offset_of!(fp_action_chunk, routes) == offset_of!(ActionChunk, routes));
+    assert!(offset_of!(fp_action_chunk, t_obs_ns) == offset_of!(ActionChunk, t_obs_ns));
+    assert!(offset_of!(fp_action_chunk, t_ready_ns) == offset_of!(ActionChunk, t_ready_ns));
+};
+
+/// A client of a patch sidecar's service (contract 3; one thread at a time).
+pub struct fp_shm_client {
+    client: ShmClient,
+    max_rows: usize,
+}
+
+/// A subscriber of an action-chunk service (contract 3; one thread at a time).
+pub struct fp_shm_chunk_subscriber {
+    subscriber: ChunkSubscriber,
+}
+
+/// The last failure's message: a static text (set without allocating, for failures that
+/// are part of normal real-time operation, such as a missed deadline) or a formatted one.
+enum LastError {
+    Static(&'static CStr),
+    Owned(CString),
+}
+
 thread_local! {
-    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+    static LAST_ERROR: RefCell<LastError> = const { RefCell::new(LastError::Static(c"")) };
 }
 
 fn set_error(message: impl std::fmt::Display) {
     let text = message.to_string().replace('\0', " ");
     let c = CString::new(text).unwrap_or_default();
-    LAST_ERROR.with(|e| *e.borrow_mut() = c);
+    LAST_ERROR.with(|e| *e.borrow_mut() = LastError::Owned(c));
 }
 
 fn fail(status: fp_status, message: impl std::fmt::Display) -> fp_status {
     set_error(message);
+    status
+}
+
+/// Like [`fail`] with a static message: allocates nothing.
+fn fail_static(status: fp_status, message: &'static CStr) -> fp_status {
+    LAST_ERROR.with(|e| *e.borrow_mut() = LastError::Static(message));
     status
 }
 
@@ -380,7 +471,10 @@ pub extern "C" fn fp_version() -> *const c_char {
 /// next failing call on this thread; "" when none failed).
 #[no_mangle]
 pub extern "C" fn fp_last_error() -> *const c_char {
-    LAST_ERROR.with(|e| e.borrow().as_ptr())
+    LAST_ERROR.with(|e| match &*e.borrow() {
+        LastError::Static(s) => s.as_ptr(),
+        LastError::Owned(s) => s.as_ptr(),
+    })
 }
 
 /// Loads a REB (safetensors, contract 1). Thread-safe result; free with `fp_reb_free`.
@@ -784,7 +878,7 @@ pub unsafe extern "C" fn fp_policy_infer(
 }
 
 /// Default controller options: the manifest's n_exec, lead 5 ticks, no blending, seed 0,
-/// tract.
+/// tract, no chunk publishing.
 #[no_mangle]
 pub extern "C" fn fp_controller_options_default() -> fp_controller_options {
     let d = ControllerOptions::default();
@@ -795,12 +889,15 @@ pub extern "C" fn fp_controller_options_default() -> fp_controller_options {
         seed: d.seed,
         backend: fp_backend::FP_BACKEND_TRACT,
         plugin: std::ptr::null(),
+        chunk_service: std::ptr::null(),
     }
 }
 
 /// Starts a controller on the policy in `policy_dir`, patched by `reb` (may be NULL for
 /// the base policy). `options` may be NULL for the defaults. The controller runs
-/// inference on its own thread; one thread ticks it.
+/// inference on its own thread; one thread ticks it. With `options.chunk_service` set,
+/// that thread also publishes every chunk on the action-chunk service (contract 3); a
+/// service that cannot be opened fails the call with `FP_STATUS_INVALID_ARGUMENT`.
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_new(
     policy_dir: *const c_char,
@@ -817,6 +914,14 @@ pub unsafe extern "C" fn fp_controller_new(
         let o = unsafe { options.as_ref() }
             .copied()
             .unwrap_or_else(|| fp_controller_options_default());
+        let chunk_service = if o.chunk_service.is_null() {
+            None
+        } else {
+            match c_str(o.chunk_service, "options.chunk_service") {
+                Ok(s) => Some(s),
+                Err(s) => return s,
+            }
+        };
         let policy = match load_policy(dir, o.backend, o.plugin) {
             Ok(p) => p,
             Err(status) => return status,
@@ -843,7 +948,7 @@ pub unsafe extern "C" fn fp_controller_new(
             blend: o.blend,
             seed: o.seed,
         };
-        match Controller::new(policy, patcher, options) {
+        match Controller::with_chunk_service(policy, patcher, options, chunk_service) {
             Ok(controller) => {
                 *out = Box::into_raw(Box::new(fp_controller { controller }));
                 fp_status::FP_STATUS_OK
@@ -945,6 +1050,218 @@ pub unsafe extern "C" fn fp_controller_stats(
             last_routes_len: s.last_routes_len,
         };
         fp_status::FP_STATUS_OK
+    })
+}
+
+/// The status of a shared-memory failure, with its message for `fp_last_error()`. A
+/// missed deadline sets a static message: a timeout allocates nothing.
+fn shm_fail(e: &ShmError) -> fp_status {
+    match e {
+        ShmError::Timeout(_) => fail_static(
+            fp_status::FP_STATUS_TIMEOUT,
+            c"no response from the sidecar within the deadline: keep the unpatched result",
+        ),
+        e => fail(e.status(), e),
+    }
+}
+
+/// Opens the patch service `service` of a running `failpatch sidecar` (contract 3, e.g.
+/// "failpatch/patch") for requests of up to `max_rows` rows of `dim` values (`dim` must
+/// be the sidecar's REB hidden width). `FP_STATUS_UNAVAILABLE` when no sidecar has
+/// created the service (retry later: the sidecar may still be starting). One thread at a
+/// time; free with `fp_shm_client_free`.
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_client_open(
+    service: *const c_char,
+    max_rows: usize,
+    dim: usize,
+    out: *mut *mut fp_shm_client,
+) -> fp_status {
+    ffi!({
+        let out = need_mut!(out, "out");
+        let service = match c_str(service, "service") {
+            Ok(s) => s,
+            Err(s) => return s,
+        };
+        match ShmClient::open(service, max_rows, dim) {
+            Ok(client) => {
+                *out = Box::into_raw(Box::new(fp_shm_client { client, max_rows }));
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => shm_fail(&e),
+        }
+    })
+}
+
+/// Closes a patch-service client (NULL is a no-op).
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_client_free(client: *mut fp_shm_client) {
+    if !client.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(client) })));
+    }
+}
+
+/// Sends `rows` x `dim` hidden states (row-major; `dim` as opened) to the sidecar and
+/// waits at most `deadline_ns` nanoseconds from the call for its answer. On success
+/// writes v (`rows * A` floats, A = the sidecar's REB action width; `action_out` may be
+/// NULL only with `action_len` 0, for a REB without action_proj) to `action_out`, Z'
+/// (`rows * dim`) to `hidden_out` when it is not NULL (NULL/0 = not requested), and the
+/// route to `info_out` (may be NULL). This layer allocates nothing on success or on a
+/// timeout; iceoryx2 0.10 makes one small allocation per request (its loan).
+///
+/// `FP_STATUS_TIMEOUT`: no answer before the deadline (the sidecar is busy, gone or
+/// restarting); keep the unpatched result. A request the sidecar rejects returns the
+/// sidecar's status (e.g. `FP_STATUS_NON_FINITE` for NaN/Inf hidden states); an
+/// `action_len` that is not `rows * A` is `FP_STATUS_INVALID_ARGUMENT` (known only once
+/// the answer arrives). On every error nothing is written. A sidecar that restarts is
+/// picked up again by the same client.
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_client_patch(
+    client: *mut fp_shm_client,
+    hidden: *const f32,
+    rows: usize,
+    dim: usize,
+    deadline_ns: u64,
+    action_out: *mut f32,
+    action_len: usize,
+    hidden_out: *mut f32,
+    hidden_len: usize,
+    info_out: *mut fp_patch_info,
+) -> fp_status {
+    ffi!({
+        let c = need_mut!(client, "client");
+        if hidden.is_null() {
+            return fail(fp_status::FP_STATUS_NULL_POINTER, "`hidden` is NULL");
+        }
+        if action_out.is_null() && action_len != 0 {
+            return fail(
+                fp_status::FP_STATUS_NULL_POINTER,
+                "`action_out` is NULL (pass NULL only with action_len 0)",
+            );
+        }
+        if dim != c.client.dim() {
+            return fail(
+                fp_status::FP_STATUS_SHAPE_MISMATCH,
+                format!(
+                    "dim is {dim}, the client was opened for dim {}",
+                    c.client.dim()
+                ),
+            );
+        }
+        if rows == 0 || rows > c.max_rows {
+            return fail(
+                fp_status::FP_STATUS_INVALID_ARGUMENT,
+                format!(
+                    "rows = {rows} is outside 1..={} (the client's max_rows)",
+                    c.max_rows
+                ),
+            );
+        }
+        // At most max_rows * dim, which the client's shared memory already holds.
+        let n = rows * dim;
+        if !hidden_out.is_null() && hidden_len != n {
+            return fail(
+                fp_status::FP_STATUS_SHAPE_MISMATCH,
+                format!("hidden_len is {hidden_len}, expected rows * dim = {n}"),
+            );
+        }
+        // SAFETY: the caller guarantees `hidden` holds rows * dim floats and the outputs
+        // hold their stated lengths.
+        let hidden = unsafe { std::slice::from_raw_parts(hidden, n) };
+        let action: &mut [f32] = if action_out.is_null() {
+            &mut []
+        } else {
+            unsafe { std::slice::from_raw_parts_mut(action_out, action_len) }
+        };
+        let patched = if hidden_out.is_null() {
+            None
+        } else {
+            Some(unsafe { std::slice::from_raw_parts_mut(hidden_out, hidden_len) })
+        };
+        let deadline = Duration::from_nanos(deadline_ns);
+        match c.client.patch(hidden, rows, deadline, action, patched) {
+            Ok(p) => {
+                if let Some(out) = unsafe { info_out.as_mut() } {
+                    *out = fp_patch_info {
+                        route: p.route,
+                        num_routes: p.num_routes,
+                        probs: p.probs,
+                    };
+                }
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => shm_fail(&e),
+        }
+    })
+}
+
+/// Subscribes to the action-chunk service `service` (contract 3, e.g.
+/// "failpatch/actions"), creating it when no publisher has yet, so it may start first.
+/// Chunks published before the subscriber exists are not delivered. One thread at a
+/// time; free with `fp_shm_chunk_subscriber_free`.
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_chunk_subscriber_open(
+    service: *const c_char,
+    out: *mut *mut fp_shm_chunk_subscriber,
+) -> fp_status {
+    ffi!({
+        let out = need_mut!(out, "out");
+        let service = match c_str(service, "service") {
+            Ok(s) => s,
+            Err(s) => return s,
+        };
+        match ChunkSubscriber::open(service) {
+            Ok(subscriber) => {
+                *out = Box::into_raw(Box::new(fp_shm_chunk_subscriber { subscriber }));
+                fp_status::FP_STATUS_OK
+            }
+            Err(e) => shm_fail(&e),
+        }
+    })
+}
+
+/// Closes a chunk subscriber (NULL is a no-op).
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_chunk_subscriber_free(subscriber: *mut fp_shm_chunk_subscriber) {
+    if !subscriber.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| {
+            drop(unsafe { Box::from_raw(subscriber) })
+        }));
+    }
+}
+
+/// Waits up to `timeout_ns` nanoseconds (0 = just look) for the next chunk. On success
+/// writes its header to `header_out` and its `rows * action_dim` actions (row-major) to
+/// the front of `actions_out`, which holds `actions_len` floats. `FP_STATUS_TIMEOUT` when
+/// no chunk arrived; a chunk larger than `actions_len` is dropped with
+/// `FP_STATUS_INVALID_ARGUMENT`. On every error nothing is written.
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_chunk_subscriber_receive(
+    subscriber: *mut fp_shm_chunk_subscriber,
+    timeout_ns: u64,
+    actions_out: *mut f32,
+    actions_len: usize,
+    header_out: *mut fp_action_chunk,
+) -> fp_status {
+    ffi!({
+        let s = need_mut!(subscriber, "subscriber");
+        let header_out = need_mut!(header_out, "header_out");
+        if actions_out.is_null() {
+            return fail(fp_status::FP_STATUS_NULL_POINTER, "`actions_out` is NULL");
+        }
+        // SAFETY: the caller guarantees `actions_out` holds `actions_len` floats.
+        let out = unsafe { std::slice::from_raw_parts_mut(actions_out, actions_len) };
+        match s.subscriber.receive(Duration::from_nanos(timeout_ns), out) {
+            Ok(Some(h)) => {
+                *header_out = h.into();
+                fp_status::FP_STATUS_OK
+            }
+            Ok(None) => fail_static(
+                fp_status::FP_STATUS_TIMEOUT,
+                c"no action chunk arrived within the timeout",
+            ),
+            Err(e) => shm_fail(&e),
+        }
     })
 }
 
