@@ -12,7 +12,7 @@
 
 use crate::policy::{Noise, Observation, Policy};
 use crate::reb::{Patcher, MAX_ROUTES};
-use crate::shm::{routes_field, ChunkPublisher, PublishedChunk};
+use crate::shm::{routes_field, ChunkPublisher, PublishedChunk, ShmError};
 use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -77,7 +77,7 @@ pub struct ControllerStats {
 }
 
 /// Why a controller could not be created or fed.
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, thiserror::Error)]
 pub enum ControllerError {
     /// An option does not fit the policy.
     #[error("invalid controller option: {0}")]
@@ -88,6 +88,9 @@ pub enum ControllerError {
     /// The worker thread could not be started.
     #[error("cannot start the inference thread: {0}")]
     Thread(String),
+    /// The action-chunk service could not be opened.
+    #[error("chunk service: {0}")]
+    ChunkService(#[from] crate::shm::ShmError),
 }
 
 struct Request {
@@ -187,7 +190,7 @@ impl Controller {
         let (to_worker, requests) = mpsc::sync_channel::<Request>(1);
         let (replies, from_worker) = mpsc::sync_channel::<Reply>(1);
         let (recycle, recycled) = mpsc::sync_channel::<Vec<f32>>(2);
-        let (opened, publisher_opened) = mpsc::sync_channel::<Result<(), String>>(1);
+        let (opened, publisher_opened) = mpsc::sync_channel::<Result<(), ShmError>>(1);
         let service = chunk_service.map(str::to_string);
         let publish = PublishSettings {
             n_exec: n_exec as u32,
@@ -205,7 +208,7 @@ impl Controller {
                     None => None,
                     Some(Ok(p)) => Some(p),
                     Some(Err(e)) => {
-                        let _ = opened.send(Err(e.to_string()));
+                        let _ = opened.send(Err(e));
                         return;
                     }
                 };
@@ -219,9 +222,7 @@ impl Controller {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
                 let _ = worker.join();
-                return Err(ControllerError::InvalidOption(format!(
-                    "chunk service: {e}"
-                )));
+                return Err(ControllerError::ChunkService(e));
             }
             Err(_) => {
                 let _ = worker.join();

@@ -13,7 +13,7 @@
 #![allow(clippy::missing_safety_doc)]
 
 use crate::backend::BackendKind;
-use crate::controller::{Controller, ControllerOptions, TickStatus};
+use crate::controller::{Controller, ControllerError, ControllerOptions, TickStatus};
 use crate::policy::{ElemType, Noise, Observation, Policy, PolicyError, TensorData};
 use crate::reb::{LoadError, PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
 use crate::shm::{ActionChunk, ChunkSubscriber, ShmClient, ShmError};
@@ -953,6 +953,7 @@ pub unsafe extern "C" fn fp_controller_new(
                 *out = Box::into_raw(Box::new(fp_controller { controller }));
                 fp_status::FP_STATUS_OK
             }
+            Err(ControllerError::ChunkService(e)) => fail(e.status(), e),
             Err(e) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
         }
     })

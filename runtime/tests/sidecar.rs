@@ -405,7 +405,7 @@ fn the_controller_publishes_every_chunk_it_produces() {
     let policy = Policy::load(dir.path(), failpatch::backend::BackendKind::Tract).unwrap();
     let m = policy.manifest().clone();
     let name = service("chunks");
-    let subscriber = ChunkSubscriber::open(&name).unwrap();
+    let mut subscriber = ChunkSubscriber::open(&name).unwrap();
     let options = ControllerOptions {
         n_exec: 4,
         lead: 2,
@@ -417,6 +417,17 @@ fn the_controller_publishes_every_chunk_it_produces() {
     let dims = controller.action_dim();
     controller.push_observation(|_| {}).unwrap();
 
+    // A buffer that is too small: an error, and the chunk is kept for the next call.
+    let mut small = [f32::NAN; 1];
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        match subscriber.receive(Duration::from_millis(10), &mut small) {
+            Ok(None) => assert!(Instant::now() < deadline, "no chunk published"),
+            Err(ShmError::InvalidArgument(_)) => break,
+            other => panic!("expected a too-small-buffer error, got {other:?}"),
+        }
+    }
+    assert!(small[0].is_nan(), "nothing written on the error");
     let mut chunk = vec![f32::NAN; m.horizon * dims];
     let header = subscriber
         .receive(Duration::from_secs(30), &mut chunk)

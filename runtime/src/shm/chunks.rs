@@ -116,8 +116,13 @@ impl ChunkPublisher {
     }
 }
 
+type ChunkSample = iceoryx2::sample::Sample<ipc::Service, [f32], ActionChunk>;
+
 /// Receives published chunks.
 pub struct ChunkSubscriber {
+    /// A chunk taken off the queue but not yet handed out (the caller's buffer was too
+    /// small); the next `receive` returns it first.
+    held: Option<ChunkSample>,
     subscriber: Subscriber<ipc::Service, [f32], ActionChunk>,
     service: String,
     _node: Node<ipc::Service>,
@@ -137,6 +142,7 @@ impl ChunkSubscriber {
             .create()
             .map_err(|e| ipc_error("create the chunk subscriber", service, e))?;
         Ok(ChunkSubscriber {
+            held: None,
             subscriber,
             service: service.to_string(),
             _node: node,
@@ -146,18 +152,22 @@ impl ChunkSubscriber {
     /// Waits up to `timeout` for the next chunk and copies its actions into `out`.
     ///
     /// Returns `Ok(None)` when none arrived. `out` must hold at least `rows * action_dim`
-    /// values; it is written only when a chunk is returned.
+    /// values; it is written only when a chunk is returned. A chunk that does not fit is
+    /// kept (an `InvalidArgument` error) and returned by the next call.
     pub fn receive(
-        &self,
+        &mut self,
         timeout: Duration,
         out: &mut [f32],
     ) -> Result<Option<ActionChunk>, ShmError> {
         let deadline = Instant::now() + timeout;
         loop {
-            let sample = self
-                .subscriber
-                .receive()
-                .map_err(|e| ipc_error("receive a chunk", &self.service, e))?;
+            let sample = match self.held.take() {
+                Some(held) => Some(held),
+                None => self
+                    .subscriber
+                    .receive()
+                    .map_err(|e| ipc_error("receive a chunk", &self.service, e))?,
+            };
             if let Some(sample) = sample {
                 let header = *sample.user_header();
                 let n = header.rows as usize * header.action_dim as usize;
@@ -169,10 +179,9 @@ impl ChunkSubscriber {
                     )));
                 }
                 if out.len() < n {
-                    return Err(ShmError::InvalidArgument(format!(
-                        "output holds {} values, the chunk has {n}",
-                        out.len()
-                    )));
+                    let message = format!("output holds {} values, the chunk has {n}", out.len());
+                    self.held = Some(sample);
+                    return Err(ShmError::InvalidArgument(message));
                 }
                 out[..n].copy_from_slice(payload);
                 return Ok(Some(header));
