@@ -8,10 +8,10 @@
 //! * `shm`: a `failpatch::shm::Sidecar` in a child process (this executable again, with
 //!   `FP_BENCH_ROLE=shm-server`), the client a `ShmClient` in this process. Compute is the
 //!   sidecar's own `compute_ns` (validation + loan + patch).
-//! * `uds`: a child process (`FP_BENCH_ROLE=uds-server`) that reads the same header and
-//!   payload from a `SOCK_STREAM` Unix socket, validates it with the same
-//!   `validate_request`, runs `Patcher::patch` and writes a `PatchResponse` (with
-//!   `compute_ns` measured the same way) and v back.
+//! * `uds`: a child process (`FP_BENCH_ROLE=uds-server`) running `failpatch::shm::uds`'s
+//!   `UdsServer`: it reads the same header and payload from a `SOCK_STREAM` Unix socket,
+//!   validates it with the same `validate_request`, runs `Patcher::patch` and writes a
+//!   `PatchResponse` (with `compute_ns` measured the same way) and v back.
 //!
 //! For each REB and transport it reports the round trip, the compute time and the transport
 //! time (round trip - compute, per call) as p50 / p99 / p99.9 / max. Two REBs: the default
@@ -34,13 +34,13 @@
 
 use failpatch::latency::LatencySummary;
 use failpatch::reb::{InitOptions, MAX_ROUTES};
-use failpatch::shm::wire::{validate_request, PatchRequest, PatchResponse, WIRE_VERSION};
+use failpatch::shm::uds::{UdsClient, UdsServer, REQUEST_HEADER_BYTES, RESPONSE_HEADER_BYTES};
 use failpatch::shm::{ShmClient, ShmError, Sidecar, SidecarOptions};
-use failpatch::{PatchError, Patcher, Reb};
+use failpatch::Reb;
 use serde_json::{json, Value};
 use std::error::Error;
-use std::io::{self, BufRead, BufReader, IoSlice, Read, Write};
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::io::{self, BufRead, BufReader, Write};
+use std::os::unix::net::UnixListener;
 use std::path::PathBuf;
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -64,11 +64,6 @@ const ROLE_ENV: &str = "FP_BENCH_ROLE";
 const ENDPOINT_ENV: &str = "FP_BENCH_ENDPOINT";
 const NULL_BIAS_ENV: &str = "FP_BENCH_NULL_BIAS";
 const READY: &str = "ready";
-
-const REQUEST_HEADER_BYTES: usize = 40;
-const RESPONSE_HEADER_BYTES: usize = 104;
-const _: () = assert!(std::mem::size_of::<PatchRequest>() == REQUEST_HEADER_BYTES);
-const _: () = assert!(std::mem::size_of::<PatchResponse>() == RESPONSE_HEADER_BYTES);
 
 fn main() {
     let result = match std::env::var(ROLE_ENV).as_deref() {
@@ -147,108 +142,6 @@ fn announce_ready(reb: &Reb) -> BenchResult<()> {
     Ok(())
 }
 
-/// `v` as bytes. f32 has no padding, and u8 has alignment 1.
-fn f32_bytes(v: &[f32]) -> &[u8] {
-    // SAFETY: the byte view covers exactly the same initialised memory as `v`.
-    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
-}
-
-/// `v` as mutable bytes; every bit pattern is a valid f32, so any write is sound.
-fn f32_bytes_mut(v: &mut [f32]) -> &mut [u8] {
-    // SAFETY: as `f32_bytes`, and the unique borrow of `v` is held for the view's lifetime.
-    unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
-}
-
-// ---------------------------------------------------------------------------------------
-// The wire headers as bytes (native endianness, the `#[repr(C)]` layouts of contract 3).
-
-fn put(buf: &mut [u8], at: usize, bytes: &[u8]) {
-    buf[at..at + bytes.len()].copy_from_slice(bytes);
-}
-
-fn u32_at(buf: &[u8], at: usize) -> u32 {
-    u32::from_ne_bytes(buf[at..at + 4].try_into().expect("4 bytes"))
-}
-
-fn u64_at(buf: &[u8], at: usize) -> u64 {
-    u64::from_ne_bytes(buf[at..at + 8].try_into().expect("8 bytes"))
-}
-
-fn encode_request(h: &PatchRequest) -> [u8; REQUEST_HEADER_BYTES] {
-    let mut b = [0u8; REQUEST_HEADER_BYTES];
-    put(&mut b, 0, &h.version.to_ne_bytes());
-    put(&mut b, 4, &h.flags.to_ne_bytes());
-    put(&mut b, 8, &h.seq.to_ne_bytes());
-    put(&mut b, 16, &h.episode.to_ne_bytes());
-    put(&mut b, 24, &h.chunk.to_ne_bytes());
-    put(&mut b, 28, &h.step.to_ne_bytes());
-    put(&mut b, 32, &h.rows.to_ne_bytes());
-    put(&mut b, 36, &h.dim.to_ne_bytes());
-    b
-}
-
-fn decode_request(b: &[u8; REQUEST_HEADER_BYTES]) -> PatchRequest {
-    PatchRequest {
-        version: u32_at(b, 0),
-        flags: u32_at(b, 4),
-        seq: u64_at(b, 8),
-        episode: u64_at(b, 16),
-        chunk: u32_at(b, 24),
-        step: u32_at(b, 28),
-        rows: u32_at(b, 32),
-        dim: u32_at(b, 36),
-    }
-}
-
-fn encode_response(h: &PatchResponse) -> [u8; RESPONSE_HEADER_BYTES] {
-    let mut b = [0u8; RESPONSE_HEADER_BYTES];
-    put(&mut b, 0, &h.version.to_ne_bytes());
-    put(&mut b, 4, &h.status.to_ne_bytes());
-    put(&mut b, 8, &h.seq.to_ne_bytes());
-    put(&mut b, 16, &h.route.to_ne_bytes());
-    put(&mut b, 20, &h.num_routes.to_ne_bytes());
-    for (i, p) in h.probs.iter().enumerate() {
-        put(&mut b, 24 + 4 * i, &p.to_ne_bytes());
-    }
-    put(&mut b, 88, &h.rows.to_ne_bytes());
-    put(&mut b, 92, &h.action_dim.to_ne_bytes());
-    put(&mut b, 96, &h.flags.to_ne_bytes());
-    put(&mut b, 100, &h.compute_ns.to_ne_bytes());
-    b
-}
-
-fn decode_response(b: &[u8; RESPONSE_HEADER_BYTES]) -> PatchResponse {
-    let mut probs = [0.0f32; MAX_ROUTES];
-    for (i, p) in probs.iter_mut().enumerate() {
-        *p = f32::from_bits(u32_at(b, 24 + 4 * i));
-    }
-    PatchResponse {
-        version: u32_at(b, 0),
-        status: u32_at(b, 4) as i32,
-        seq: u64_at(b, 8),
-        route: u32_at(b, 16),
-        num_routes: u32_at(b, 20),
-        probs,
-        rows: u32_at(b, 88),
-        action_dim: u32_at(b, 92),
-        flags: u32_at(b, 96),
-        compute_ns: u32_at(b, 100),
-    }
-}
-
-/// `write_all` for several buffers with as few `writev` calls as the socket allows.
-fn write_all_vectored(w: &mut impl Write, mut bufs: &mut [IoSlice<'_>]) -> io::Result<()> {
-    while !bufs.is_empty() {
-        match w.write_vectored(bufs) {
-            Ok(0) => return Err(io::ErrorKind::WriteZero.into()),
-            Ok(n) => IoSlice::advance_slices(&mut bufs, n),
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(())
-}
-
 // ---------------------------------------------------------------------------------------
 // Server roles (child processes).
 
@@ -281,25 +174,13 @@ fn shm_server() -> BenchResult<()> {
     Ok(())
 }
 
-/// The status the sidecar answers a failed patch with (`ffi::patch_status`, crate-private).
-fn patch_status(e: &PatchError) -> i32 {
-    use failpatch::ffi::fp_status::*;
-    (match e {
-        PatchError::NonFiniteHidden { .. } | PatchError::HiddenOverflow => FP_STATUS_NON_FINITE,
-        PatchError::NoActionProjection | PatchError::RowsOutOfRange { .. } => {
-            FP_STATUS_INVALID_ARGUMENT
-        }
-        _ => FP_STATUS_SHAPE_MISMATCH,
-    }) as i32
-}
-
 /// The same work as the sidecar behind a Unix stream socket: read header + Z, validate,
 /// patch, write header + v. One client; exits when it disconnects or stdin closes.
 fn uds_server() -> BenchResult<()> {
     let path = PathBuf::from(env_required(ENDPOINT_ENV)?);
     let null_bias: f32 = env_required(NULL_BIAS_ENV)?.parse()?;
     let reb = build_reb(null_bias)?;
-    let mut patcher = Patcher::new(Arc::clone(&reb), H)?;
+    let mut server = UdsServer::new(Arc::clone(&reb), H)?;
     let listener = UnixListener::bind(&path)?;
     let _remove_socket = RemoveOnDrop(path.clone());
     let stop = stdin_closed();
@@ -316,75 +197,7 @@ fn uds_server() -> BenchResult<()> {
     announce_ready(&reb)?;
     drop(reb);
     let (mut stream, _) = listener.accept()?;
-    let mut z = vec![0.0f32; H * D];
-    let mut v = vec![0.0f32; H * A];
-    let mut header_bytes = [0u8; REQUEST_HEADER_BYTES];
-    loop {
-        match stream.read_exact(&mut header_bytes) {
-            Ok(()) => {}
-            Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(()),
-            Err(e) => return Err(e.into()),
-        }
-        let header = decode_request(&header_bytes);
-        // A stream needs the payload length before validation can run; a length the server
-        // has no room for ends the connection (the sidecar's static shm sizes refuse it too).
-        let len = header.rows as usize * header.dim as usize;
-        if len > z.len() {
-            return Err(format!("request of {len} values exceeds max_rows * d").into());
-        }
-        stream.read_exact(f32_bytes_mut(&mut z[..len]))?;
-
-        let start = Instant::now();
-        let outcome = validate_request(&header, len, D, H)
-            .map_err(|e| e.status())
-            .and_then(|valid| {
-                if valid.return_hidden {
-                    // Not part of this benchmark's exchange.
-                    Err(failpatch::ffi::fp_status::FP_STATUS_INVALID_ARGUMENT as i32)
-                } else {
-                    let rows = valid.rows;
-                    patcher
-                        .patch(&z[..len], rows, D, Some(&mut v[..rows * A]), None)
-                        .map(|info| (rows, info))
-                        .map_err(|e| patch_status(&e))
-                }
-            });
-        let (response, v_len) = match outcome {
-            Ok((rows, info)) => (
-                PatchResponse {
-                    version: WIRE_VERSION,
-                    status: 0,
-                    seq: header.seq,
-                    route: info.route,
-                    num_routes: info.num_routes,
-                    probs: info.probs,
-                    rows: rows as u32,
-                    action_dim: A as u32,
-                    flags: 0,
-                    compute_ns: elapsed_ns(start),
-                },
-                rows * A,
-            ),
-            Err(status) => (
-                PatchResponse {
-                    version: WIRE_VERSION,
-                    status,
-                    seq: header.seq,
-                    compute_ns: elapsed_ns(start),
-                    ..PatchResponse::default()
-                },
-                0,
-            ),
-        };
-        let out_header = encode_response(&response);
-        write_all_vectored(
-            &mut stream,
-            &mut [
-                IoSlice::new(&out_header),
-                IoSlice::new(f32_bytes(&v[..v_len])),
-            ],
-        )?;
-    }
+    Ok(server.serve(&mut stream)?)
 }
 
 /// Removes a file when dropped (the UDS server's socket, on every return path).
@@ -394,10 +207,6 @@ impl Drop for RemoveOnDrop {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.0);
     }
-}
-
-fn elapsed_ns(start: Instant) -> u32 {
-    u32::try_from(start.elapsed().as_nanos()).unwrap_or(u32::MAX)
 }
 
 // ---------------------------------------------------------------------------------------
@@ -484,70 +293,6 @@ struct Exchange {
     compute: Duration,
 }
 
-/// The Unix-socket client: the same request and response as the shm client.
-struct UdsClient {
-    stream: UnixStream,
-    seq: u64,
-    payload: Vec<u8>,
-}
-
-impl UdsClient {
-    fn connect(path: &PathBuf) -> BenchResult<Self> {
-        Ok(UdsClient {
-            stream: UnixStream::connect(path)?,
-            seq: 0,
-            payload: vec![0u8; H * A * 4],
-        })
-    }
-
-    fn patch(
-        &mut self,
-        hidden: &[f32],
-        rows: usize,
-        action_out: &mut [f32],
-    ) -> BenchResult<Exchange> {
-        self.seq += 1;
-        let header = encode_request(&PatchRequest {
-            version: WIRE_VERSION,
-            flags: 0,
-            seq: self.seq,
-            episode: 0,
-            chunk: 0,
-            step: 0,
-            rows: rows as u32,
-            dim: D as u32,
-        });
-        write_all_vectored(
-            &mut self.stream,
-            &mut [IoSlice::new(&header), IoSlice::new(f32_bytes(hidden))],
-        )?;
-        let mut response = [0u8; RESPONSE_HEADER_BYTES];
-        self.stream.read_exact(&mut response)?;
-        let h = decode_response(&response);
-        let len = h.rows as usize * h.action_dim as usize;
-        if len > self.payload.len() {
-            return Err(format!("response of {len} values is larger than asked for").into());
-        }
-        self.stream.read_exact(&mut self.payload[..len * 4])?;
-        if h.version != WIRE_VERSION || h.seq != self.seq {
-            return Err(format!("response {h:?} does not answer request {}", self.seq).into());
-        }
-        if h.status != 0 {
-            return Err(format!("the UDS server rejected the request: status {}", h.status).into());
-        }
-        if len != action_out.len() {
-            return Err(format!("response of {len} values, expected {}", action_out.len()).into());
-        }
-        for (out, b) in action_out.iter_mut().zip(self.payload.chunks_exact(4)) {
-            *out = f32::from_ne_bytes(b.try_into().expect("4 bytes"));
-        }
-        Ok(Exchange {
-            route: h.route,
-            compute: Duration::from_nanos(h.compute_ns.into()),
-        })
-    }
-}
-
 /// One measured call.
 #[derive(Clone, Copy)]
 struct Call {
@@ -627,7 +372,7 @@ impl Clients {
             ServerProcess::spawn("uds-server", &socket_str, null_bias, Some(socket.clone()))?;
         Ok(Clients {
             shm: ShmClient::open(&service, H, D)?,
-            uds: UdsClient::connect(&socket)?,
+            uds: UdsClient::connect(&socket, H, D, A)?,
             shm_server,
             uds_server,
         })
@@ -650,7 +395,13 @@ impl Clients {
                 Err(ShmError::Timeout(_)) => None,
                 Err(e) => return Err(e.into()),
             },
-            Transport::Uds => Some(self.uds.patch(hidden, H, action_out)?),
+            Transport::Uds => {
+                let p = self.uds.patch(hidden, H, action_out)?;
+                Some(Exchange {
+                    route: p.route,
+                    compute: p.compute(),
+                })
+            }
         };
         Ok((start.elapsed(), exchange))
     }

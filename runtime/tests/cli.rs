@@ -233,3 +233,42 @@ fn demo_runs_and_reports_routes_and_latency() {
     }
     assert!(text.contains("p99.9"), "{text}");
 }
+
+#[test]
+fn bench_shm_roundtrip_writes_json_with_both_transports() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let o = failpatch(&[
+        "bench",
+        "--scenario",
+        "shm-roundtrip",
+        "--iters",
+        "20",
+        "--warmup",
+        "2",
+        "--json",
+        path(&json),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(doc["complete"], true, "{doc}");
+    assert!(
+        doc["machine"]["logical_cores"].as_u64().unwrap() >= 1,
+        "{doc}"
+    );
+    assert!(doc["machine"]["patch_kernel"].is_string(), "{doc}");
+    let rows = doc["results"].as_array().unwrap();
+    for transport in ["shm", "uds"] {
+        for metric in ["round_trip", "compute", "transport"] {
+            let row = rows
+                .iter()
+                .find(|r| r["transport"] == transport && r["metric"] == metric)
+                .unwrap_or_else(|| panic!("{transport} {metric} in {doc}"));
+            assert_eq!(row["scenario"], "shm-roundtrip");
+            for key in ["n", "p50_us", "p99_us", "p999_us", "max_us"] {
+                assert!(row[key].is_number(), "{key} in {row}");
+            }
+        }
+    }
+}
