@@ -606,8 +606,8 @@ void fp_shm_chunk_subscriber_free(struct fp_shm_chunk_subscriber *subscriber);
  * Waits up to `timeout_ns` nanoseconds (0 = just look) for the next chunk. On success
  * writes its header to `header_out` and its `rows * action_dim` actions (row-major) to
  * the front of `actions_out`, which holds `actions_len` floats. `FP_STATUS_TIMEOUT` when
- * no chunk arrived; a chunk larger than `actions_len` is dropped with
- * `FP_STATUS_INVALID_ARGUMENT`. On every error nothing is written.
+ * no chunk arrived; a chunk larger than `actions_len` gives `FP_STATUS_INVALID_ARGUMENT`
+ * and is kept: the next call returns it. On every error nothing is written.
  */
 enum fp_status fp_shm_chunk_subscriber_receive(struct fp_shm_chunk_subscriber *subscriber,
                                                uint64_t timeout_ns,

@@ -953,7 +953,9 @@ pub unsafe extern "C" fn fp_controller_new(
                 *out = Box::into_raw(Box::new(fp_controller { controller }));
                 fp_status::FP_STATUS_OK
             }
-            Err(ControllerError::ChunkService(e)) => fail(e.status(), e),
+            Err(ControllerError::ChunkService(e)) => {
+                fail(e.status(), format!("chunk service: {e}"))
+            }
             Err(e) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
         }
     })
@@ -1234,8 +1236,8 @@ pub unsafe extern "C" fn fp_shm_chunk_subscriber_free(subscriber: *mut fp_shm_ch
 /// Waits up to `timeout_ns` nanoseconds (0 = just look) for the next chunk. On success
 /// writes its header to `header_out` and its `rows * action_dim` actions (row-major) to
 /// the front of `actions_out`, which holds `actions_len` floats. `FP_STATUS_TIMEOUT` when
-/// no chunk arrived; a chunk larger than `actions_len` is dropped with
-/// `FP_STATUS_INVALID_ARGUMENT`. On every error nothing is written.
+/// no chunk arrived; a chunk larger than `actions_len` gives `FP_STATUS_INVALID_ARGUMENT`
+/// and is kept: the next call returns it. On every error nothing is written.
 #[no_mangle]
 pub unsafe extern "C" fn fp_shm_chunk_subscriber_receive(
     subscriber: *mut fp_shm_chunk_subscriber,

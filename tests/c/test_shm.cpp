@@ -553,8 +553,8 @@ void test_chunks(const std::string &service, const std::string &policy_dir,
               unsigned(header.routes[0]), unsigned(header.routes[1]), unsigned(header.routes[2]),
               unsigned(header.routes[3]), (header.t_ready_ns - header.t_obs_ns) / 1e6);
 
-  // Keep ticking: the next chunk arrives with seq 1. A too small buffer drops it (and
-  // writes nothing), so it goes first and the chunk after it is read in full.
+  // Keep ticking: the next chunk arrives with seq 1. A too small buffer is an error that
+  // writes nothing and keeps the chunk, so the next call returns seq 1 in full, then 2.
   bool small_checked = false;
   uint64_t last_seq = 0;
   const auto t2 = Clock::now();
@@ -576,7 +576,6 @@ void test_chunks(const std::string &service, const std::string &policy_dir,
       CHECK_STATUS(st, FP_STATUS_INVALID_ARGUMENT);
       CHECK(untouched(header), "a too small buffer was written");
       small_checked = true;
-      last_seq = 1;
       continue;
     }
     CHECK_STATUS(st, FP_STATUS_OK);
