@@ -10,6 +10,7 @@ pub mod controller;
 pub mod ffi;
 pub mod kernels;
 pub mod latency;
+pub mod latency_plot;
 pub mod policy;
 pub mod reb;
 pub mod shm;

@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use failpatch::backend::BackendKind;
 use failpatch::controller::{Controller, ControllerOptions, TickStatus};
 use failpatch::latency::LatencySummary;
+use failpatch::latency_plot::write_histogram_svg;
 use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
 #[cfg(feature = "ort")]
@@ -154,6 +155,9 @@ struct BenchArgs {
     /// Write every scenario's results and the machine as one JSON document here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write a latency histogram (SVG) of every reported row into this directory.
+    #[arg(long, value_name = "DIR")]
+    plots: Option<PathBuf>,
     /// controller: ticks at 50 Hz (10000 = 200 s).
     #[arg(long, default_value_t = 10_000)]
     ticks: usize,
@@ -775,8 +779,19 @@ fn bench(args: &BenchArgs) -> Result<(), String> {
         reb.kernel().name(),
         deadline.as_micros()
     );
-    let mut results = Results::default();
+    if let Some(dir) = &args.plots {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| format!("cannot create plot directory {}: {e}", dir.display()))?;
+    }
+    let mut results = Results {
+        keep_samples: args.plots.is_some(),
+        ..Results::default()
+    };
     let outcome = bench_scenarios(args, &bytes, &reb, &mut results);
+    let (plots, plot_errors) = match &args.plots {
+        Some(dir) => results.write_plots(dir),
+        None => (Vec::new(), Vec::new()),
+    };
     if let Some(path) = &args.json {
         let document = serde_json::json!({
             "failpatch": failpatch::VERSION,
@@ -801,12 +816,24 @@ fn bench(args: &BenchArgs) -> Result<(), String> {
             "complete": outcome.is_ok(),
             "error": outcome.as_ref().err(),
             "results": results.rows,
+            "plots": plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "plot_errors": plot_errors,
         });
         let text = serde_json::to_string_pretty(&document).map_err(|e| e.to_string())? + "\n";
         std::fs::write(path, text).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
         println!("wrote {}", path.display());
     }
-    outcome
+    if args.plots.is_some() {
+        println!("wrote {} latency histograms:", plots.len());
+        for path in &plots {
+            println!("  {}", path.display());
+        }
+    }
+    outcome?;
+    match plot_errors.first() {
+        None => Ok(()),
+        Some(first) => Err(format!("{} plots failed: {first}", plot_errors.len())),
+    }
 }
 
 /// The scenarios `args` selects, in table order; each adds its rows to `results`.
@@ -913,10 +940,23 @@ fn scenario_name(scenario: Scenario) -> String {
         .map_or_else(String::new, |v| v.get_name().to_string())
 }
 
-/// Every summary a bench printed, as JSON rows (for `--json`).
+/// Every summary a bench printed, as JSON rows (for `--json`), and each row's samples
+/// when they are to be plotted (`--plots`).
 #[derive(Default)]
 struct Results {
     rows: Vec<serde_json::Value>,
+    /// Keep each row's samples for [`Results::write_plots`] (only with `--plots`).
+    keep_samples: bool,
+    kept: Vec<KeptSamples>,
+}
+
+/// The samples of one row of [`Results`], kept for its histogram.
+struct KeptSamples {
+    /// Index of the row in `Results::rows`.
+    row: usize,
+    title: String,
+    samples: Vec<Duration>,
+    deadline: Option<Duration>,
 }
 
 impl Results {
@@ -946,8 +986,38 @@ impl Results {
             object.insert("misses".into(), deadline.map(|_| s.misses).into());
             object.insert("deadline_us".into(), deadline.map(us).into());
         }
+        if self.keep_samples {
+            self.kept.push(KeptSamples {
+                row: self.rows.len(),
+                title: plot_title(&row, label),
+                samples: samples.to_vec(),
+                deadline,
+            });
+        }
         self.rows.push(row);
         Some(s)
+    }
+
+    /// Writes one histogram SVG per kept row into `dir` as `NN-title.svg`, adds its path
+    /// to the row as `plot`, and frees the samples; returns the paths and the errors.
+    fn write_plots(&mut self, dir: &Path) -> (Vec<PathBuf>, Vec<String>) {
+        let (mut written, mut errors) = (Vec::new(), Vec::new());
+        for kept in std::mem::take(&mut self.kept) {
+            let path = dir.join(format!("{:02}-{}.svg", kept.row, file_slug(&kept.title)));
+            match write_histogram_svg(&path, &kept.title, &kept.samples, kept.deadline) {
+                Ok(()) => {
+                    if let Some(object) = self.rows[kept.row].as_object_mut() {
+                        object.insert("plot".into(), path.display().to_string().into());
+                    }
+                    written.push(path);
+                }
+                Err(e) => {
+                    println!("plot: {e}");
+                    errors.push(e.to_string());
+                }
+            }
+        }
+        (written, errors)
     }
 
     /// One engine's timed calls of one scenario, against the deadline.
@@ -973,6 +1043,35 @@ impl Results {
             Some(deadline),
         );
     }
+}
+
+/// A row's plot title: its scenario, its engine where the label does not name it, and
+/// its label (without a repeated scenario), with runs of spaces collapsed.
+fn plot_title(fields: &serde_json::Value, label: &str) -> String {
+    let field = |name: &str| fields.get(name).and_then(|v| v.as_str()).unwrap_or("");
+    let (scenario, engine) = (field("scenario"), field("engine"));
+    let label = label.split_whitespace().collect::<Vec<_>>().join(" ");
+    let rest = label.strip_prefix(scenario).unwrap_or(&label).trim();
+    let mut parts = vec![scenario];
+    if !engine.is_empty() && !rest.split(' ').any(|word| word == engine) {
+        parts.push(engine);
+    }
+    parts.push(rest);
+    parts.retain(|p| !p.is_empty());
+    parts.join(" ")
+}
+
+/// `title` as a file name: lower-case letters, digits and dots, other runs as one `-`.
+fn file_slug(title: &str) -> String {
+    let mut slug = String::new();
+    for c in title.chars() {
+        if c.is_ascii_alphanumeric() || c == '.' {
+            slug.push(c.to_ascii_lowercase());
+        } else if !slug.ends_with('-') {
+            slug.push('-');
+        }
+    }
+    slug.trim_matches('-').to_string()
 }
 
 /// The machine a bench ran on: CPU model and the flags the kernels care about (from
