@@ -35,6 +35,12 @@ pub struct ShmPatch {
     pub compute_ns: u32,
 }
 
+/// How long `patch` polls its pending response before sleeping on response-ready
+/// (contract 3 allows a client to spin). Measured on a quiet machine: the Null-route
+/// transport p50 went from 110 to 82 us, because waking a sleeping client costs more than
+/// the Null-route patch takes; expert routes (~1.7 ms) still sleep.
+const SPIN: Duration = Duration::from_micros(150);
+
 type PatchClient = Client<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
 
 /// A connection to one patch service; one thread at a time.
@@ -195,6 +201,10 @@ impl ShmClient {
             let now = Instant::now();
             if now >= deadline_at {
                 return Err(ShmError::Timeout(deadline));
+            }
+            if now - start < SPIN {
+                std::hint::spin_loop();
+                continue;
             }
             // Woken by any answer of the sidecar; a spurious wake just loops.
             let _ = self.response_ready.timed_wait(|_| {}, deadline_at - now);
