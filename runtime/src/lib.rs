@@ -11,6 +11,7 @@ pub mod ffi;
 pub mod kernels;
 pub mod latency;
 pub mod latency_plot;
+mod onnx_proto;
 pub mod policy;
 pub mod reb;
 pub mod shm;

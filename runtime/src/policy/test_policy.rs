@@ -9,14 +9,12 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use prost::Message;
+use crate::onnx_proto::{
+    attr_int, attr_ints, attr_tensor, fixed_value_info, model_bytes, tensor_f32, tensor_i64,
+};
 use safetensors::tensor::{Dtype, TensorView};
 use serde_json::json;
-use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
-};
+use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, NodeProto, TensorProto};
 
 /// Shapes of the test policy (TEST_POLICY.md); `Default` = the table's defaults.
 #[derive(Clone, Debug)]
@@ -419,78 +417,6 @@ impl Weights {
 // ---------------------------------------------------------------------------------------
 // ONNX protobuf building
 
-fn attr_int(name: &str, i: i64) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Int as i32,
-        i,
-        ..Default::default()
-    }
-}
-
-fn attr_ints(name: &str, ints: &[i64]) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Ints as i32,
-        ints: ints.to_vec(),
-        ..Default::default()
-    }
-}
-
-fn attr_tensor(name: &str, t: TensorProto) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Tensor as i32,
-        t: Some(t),
-        ..Default::default()
-    }
-}
-
-fn dims_i64(dims: &[usize]) -> Vec<i64> {
-    dims.iter().map(|&x| x as i64).collect()
-}
-
-fn tensor_f32(name: &str, dims: &[usize], values: Vec<f32>) -> TensorProto {
-    TensorProto {
-        name: name.into(),
-        dims: dims_i64(dims),
-        data_type: DataType::Float as i32,
-        float_data: values,
-        ..Default::default()
-    }
-}
-
-fn tensor_i64(name: &str, dims: &[usize], values: &[i64]) -> TensorProto {
-    TensorProto {
-        name: name.into(),
-        dims: dims_i64(dims),
-        data_type: DataType::Int64 as i32,
-        int64_data: values.to_vec(),
-        ..Default::default()
-    }
-}
-
-fn value_info(name: &str, elem: DataType, dims: &[usize]) -> ValueInfoProto {
-    let dim = dims
-        .iter()
-        .map(|&x| tensor_shape_proto::Dimension {
-            value: Some(tensor_shape_proto::dimension::Value::DimValue(x as i64)),
-            ..Default::default()
-        })
-        .collect();
-    ValueInfoProto {
-        name: name.into(),
-        r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
-                elem_type: elem as i32,
-                shape: Some(TensorShapeProto { dim }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
 /// Accumulates nodes, initializers and graph inputs/outputs; names intermediate tensors
 /// `/{scope}/{Op}_{n}_output_0` as the PyTorch exporter does.
 struct GraphBuilder {
@@ -560,12 +486,12 @@ impl GraphBuilder {
     }
 
     fn input(&mut self, name: &str, elem: DataType, dims: &[usize]) -> String {
-        self.graph.input.push(value_info(name, elem, dims));
+        self.graph.input.push(fixed_value_info(name, elem, dims));
         name.to_string()
     }
 
     fn output(&mut self, name: &str, elem: DataType, dims: &[usize]) {
-        self.graph.output.push(value_info(name, elem, dims));
+        self.graph.output.push(fixed_value_info(name, elem, dims));
     }
 
     /// `Reshape(x, shape)` with the shape as a Constant.
@@ -631,21 +557,6 @@ impl GraphBuilder {
     fn finish(self) -> GraphProto {
         self.graph
     }
-}
-
-fn model_bytes(graph: GraphProto) -> Vec<u8> {
-    ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 17,
-        }],
-        producer_name: "failpatch".into(),
-        producer_version: crate::VERSION.into(),
-        graph: Some(graph),
-        ..Default::default()
-    }
-    .encode_to_vec()
 }
 
 // ---------------------------------------------------------------------------------------
@@ -981,6 +892,8 @@ fn manifest(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use prost::Message;
+    use tract_onnx::pb::ModelProto;
     use tract_onnx::prelude::*;
 
     const ALL: [TestPolicyVariant; 4] = [

@@ -18,13 +18,12 @@
 //! [`Patcher`]: super::Patcher
 
 use super::{decode_weights, LoadError, Reb, RebConfig, RebDims};
-use prost::Message;
-use safetensors::SafeTensors;
-use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
+use crate::onnx_proto::{
+    attr_float, attr_graph, attr_int, attr_ints, model_bytes, tensor_f32, tensor_i64, value_info,
+    Dim,
 };
+use safetensors::SafeTensors;
+use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, NodeProto};
 
 /// The graph input: the action hidden states `Z`, f32 `[rows, d]`.
 pub const INPUT_HIDDEN: &str = "action_hidden";
@@ -38,7 +37,7 @@ pub const OUTPUT_PROBS: &str = "probs";
 pub const OUTPUT_ROUTE: &str = "route";
 
 /// The ONNX opset the exports use.
-pub const ONNX_OPSET: i64 = 17;
+pub const ONNX_OPSET: i64 = crate::onnx_proto::ONNX_OPSET;
 
 /// The symbolic name of the row dimension (`H`).
 const ROWS: &str = "rows";
@@ -173,7 +172,7 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
     g.graph.input.push(value_info(
         INPUT_HIDDEN,
         DataType::Float,
-        &[Dim::Rows, Dim::Fixed(d)],
+        &[Dim::Param(ROWS), Dim::Fixed(d)],
     ));
 
     // Steps 1-3: pool, LayerNorm, logits, softmax, Top-1 (first maximum wins).
@@ -281,14 +280,14 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
             then.graph.output.push(value_info(
                 "expert.z_patched",
                 DataType::Float,
-                &[Dim::Rows, Dim::Fixed(d)],
+                &[Dim::Param(ROWS), Dim::Fixed(d)],
             ));
             let mut null = Graph::new("null_branch");
             null.node("Identity", &[INPUT_HIDDEN], &["null.z_patched"], vec![]);
             null.graph.output.push(value_info(
                 "null.z_patched",
                 DataType::Float,
-                &[Dim::Rows, Dim::Fixed(d)],
+                &[Dim::Param(ROWS), Dim::Fixed(d)],
             ));
             g.node(
                 "If",
@@ -331,13 +330,13 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
         g.graph.output.push(value_info(
             OUTPUT_ACTION,
             DataType::Float,
-            &[Dim::Rows, Dim::Fixed(a)],
+            &[Dim::Param(ROWS), Dim::Fixed(a)],
         ));
     }
     g.graph.output.push(value_info(
         OUTPUT_PATCHED,
         DataType::Float,
-        &[Dim::Rows, Dim::Fixed(d)],
+        &[Dim::Param(ROWS), Dim::Fixed(d)],
     ));
     g.graph.output.push(value_info(
         OUTPUT_PROBS,
@@ -347,18 +346,7 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
     g.graph
         .output
         .push(value_info(OUTPUT_ROUTE, DataType::Int64, &[Dim::Fixed(1)]));
-    ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: ONNX_OPSET,
-        }],
-        producer_name: "failpatch".into(),
-        producer_version: crate::VERSION.into(),
-        graph: Some(g.graph),
-        ..Default::default()
-    }
-    .encode_to_vec()
+    model_bytes(g.graph)
 }
 
 /// `out = Z + s * W_down^T [SiLU(Z W_gate^T) * (Z W_up^T)]` for one expert whose
@@ -483,91 +471,11 @@ impl Graph {
     }
 
     fn init_f32(&mut self, name: &str, dims: &[usize], values: Vec<f32>) {
-        debug_assert_eq!(dims.iter().product::<usize>(), values.len());
-        self.graph.initializer.push(TensorProto {
-            name: name.into(),
-            dims: dims.iter().map(|&x| x as i64).collect(),
-            data_type: DataType::Float as i32,
-            float_data: values,
-            ..Default::default()
-        });
+        self.graph.initializer.push(tensor_f32(name, dims, values));
     }
 
     fn init_i64(&mut self, name: &str, dims: &[usize], values: &[i64]) {
-        self.graph.initializer.push(TensorProto {
-            name: name.into(),
-            dims: dims.iter().map(|&x| x as i64).collect(),
-            data_type: DataType::Int64 as i32,
-            int64_data: values.to_vec(),
-            ..Default::default()
-        });
-    }
-}
-
-fn attr_int(name: &str, i: i64) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Int as i32,
-        i,
-        ..Default::default()
-    }
-}
-
-fn attr_ints(name: &str, ints: &[i64]) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Ints as i32,
-        ints: ints.to_vec(),
-        ..Default::default()
-    }
-}
-
-fn attr_float(name: &str, f: f32) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Float as i32,
-        f,
-        ..Default::default()
-    }
-}
-
-fn attr_graph(name: &str, g: GraphProto) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Graph as i32,
-        g: Some(g),
-        ..Default::default()
-    }
-}
-
-/// One dimension of a value info.
-enum Dim {
-    Fixed(usize),
-    /// The symbolic row count.
-    Rows,
-}
-
-fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoProto {
-    let dim = dims
-        .iter()
-        .map(|x| tensor_shape_proto::Dimension {
-            value: Some(match x {
-                Dim::Fixed(n) => tensor_shape_proto::dimension::Value::DimValue(*n as i64),
-                Dim::Rows => tensor_shape_proto::dimension::Value::DimParam(ROWS.into()),
-            }),
-            ..Default::default()
-        })
-        .collect();
-    ValueInfoProto {
-        name: name.into(),
-        r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
-                elem_type: elem as i32,
-                shape: Some(TensorShapeProto { dim }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
+        self.graph.initializer.push(tensor_i64(name, dims, values));
     }
 }
 
@@ -575,6 +483,8 @@ fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoProto {
 mod tests {
     use super::*;
     use crate::reb::InitOptions;
+    use prost::Message;
+    use tract_onnx::pb::ModelProto;
 
     fn small() -> RebWeights {
         let options = InitOptions {
