@@ -6,33 +6,11 @@ use failpatch::backend::BackendKind;
 use failpatch::controller::{Controller, ControllerOptions, TickStatus};
 use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
 use failpatch::policy::{Policy, TensorData};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::time::{Duration, Instant};
 
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to the system allocator; only counts on the calling thread.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        System.realloc(ptr, layout, new_size)
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "common/counting_alloc.rs"]
+mod counting_alloc;
+use counting_alloc::allocations;
 
 #[test]
 fn ticks_and_pushes_allocate_nothing_on_the_control_thread() {
@@ -67,7 +45,7 @@ fn ticks_and_pushes_allocate_nothing_on_the_control_thread() {
             controller.stats()
         );
     }
-    let before = ALLOCATIONS.with(Cell::get);
+    let before = allocations();
     let chunks = controller.stats().chunks;
     for _ in 0..200 {
         controller.push_observation(fill).unwrap();
@@ -75,7 +53,7 @@ fn ticks_and_pushes_allocate_nothing_on_the_control_thread() {
         assert_ne!(status, TickStatus::NotReady);
         std::thread::sleep(Duration::from_millis(1));
     }
-    let allocations = ALLOCATIONS.with(Cell::get) - before;
+    let allocations = allocations() - before;
     assert!(
         controller.stats().chunks > chunks,
         "chunks kept switching while counting"
