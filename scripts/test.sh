@@ -33,13 +33,21 @@ if [[ ! -x .venv/bin/python ]] || ! cmp -s "$req" .venv/.requirements 2>/dev/nul
 fi
 
 rustup component add rustfmt clippy >/dev/null 2>&1 || true
+# One profile (`ci`: release code with our crates' debug assertions and overflow checks)
+# and one feature set (workspace-hack/) for every build below, so the dependency tree is
+# compiled once (plus clippy's metadata-only pass, which shares the build scripts and
+# proc-macros).
+profile=ci
+target_dir="${CARGO_TARGET_DIR:-target}"
 cargo fmt --all --check
-cargo clippy --workspace --all-targets --locked -- -D warnings
+.venv/bin/python scripts/check_features.py
+cargo clippy --workspace --all-targets --profile "$profile" --locked -- -D warnings
 .venv/bin/python tests/reference/test_reference.py
 .venv/bin/python tests/reference/test_policy_reference.py
-cargo build -p failpatch-ort-plugin --locked  # the cdylib runtime/tests/plugin.rs loads
+# libfailpatch (.so/.a) and the CLI for tests/c_abi.rs, the cdylib runtime/tests/plugin.rs
+# loads, the trainer binary: the nested builds of those tests are then no-ops.
+cargo build --workspace --profile "$profile" --locked
 # The Python shared-memory client (contract 3) end to end against the real sidecar binary.
-cargo build -p failpatch --bin failpatch --locked
-.venv/bin/python examples/python/test_client.py
+FAILPATCH_BIN="$target_dir/$profile/failpatch" .venv/bin/python examples/python/test_client.py
 # FAILPATCH_REQUIRE_TOOLS: tests/c_abi.rs fails instead of skipping when a tool is missing.
-FAILPATCH_REQUIRE_TOOLS=1 cargo test --workspace --locked --no-fail-fast
+FAILPATCH_REQUIRE_TOOLS=1 cargo test --workspace --profile "$profile" --locked --no-fail-fast

@@ -13,8 +13,9 @@
 //! failpatch`; cargo releases its build lock before it runs the tests, so this nested
 //! build does not wait on the outer one), into the same target directory and profile as
 //! this test. `FAILPATCH_C_ABI_NO_BUILD=1` skips the build (then the artefacts must
-//! exist). The deadline test links the release library (`cargo build --release -p
-//! failpatch --lib`): the debug library's inference of the pi0.5-shaped policy with
+//! exist). The deadline test links an optimised library (this test's own under an
+//! optimised profile such as `ci`, else `cargo build --release -p failpatch --lib`):
+//! the debug library's inference of the pi0.5-shaped policy with
 //! expert routes takes about as long as the 200 ms lead. It demands zero misses when the
 //! worst inference stayed below 160 ms (always with `FAILPATCH_STRICT_DEADLINE=1`).
 //!
@@ -939,10 +940,17 @@ fn cmake_packages_build_the_example_and_the_c_tests() {
 fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
     let _serial = serial();
     let env = env();
-    // The release library: in the debug one, an inference of the pi0.5-shaped policy
+    // An optimised library: in the debug one, an inference of the pi0.5-shaped policy
     // whose steps take expert routes costs about the 200 ms lead (see the module doc).
-    let release = env.target_dir.join("release");
-    cargo_build(&env.root, &env.target_dir, &release, &["--lib"]);
+    // Under an optimised profile (scripts/test.sh runs the `ci` profile) that is this
+    // test's own; under `dev` it is the release library.
+    let release = if env.lib_dir.file_name().is_some_and(|n| n == "debug") {
+        let release = env.target_dir.join("release");
+        cargo_build(&env.root, &env.target_dir, &release, &["--lib"]);
+        release
+    } else {
+        env.lib_dir.clone()
+    };
     let lib = release.join("libfailpatch.so");
     assert!(
         lib.is_file(),

@@ -126,8 +126,12 @@ fn ort_plugin() -> PathBuf {
         if let Some(cargo) = std::env::var_os("CARGO") {
             let mut build = Command::new(cargo);
             build.args(["build", "-p", "failpatch-ort-plugin"]);
-            if profile_dir.file_name().is_some_and(|n| n == "release") {
-                build.arg("--release");
+            // The profile whose output directory this test runs from (`debug` is `dev`).
+            match profile_dir.file_name().and_then(|n| n.to_str()) {
+                Some("debug") | None => {}
+                Some(profile) => {
+                    build.args(["--profile", profile]);
+                }
             }
             if let Some(target) = profile_dir.parent() {
                 build.env("CARGO_TARGET_DIR", target);
