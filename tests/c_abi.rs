@@ -1243,7 +1243,7 @@ fn shm_cpp_test_is_clean_under_asan_ubsan_and_lsan() {
 }
 
 /// `fp_shm_client_patch` adds no heap allocation of its own, served or timed out (the
-/// real-time rules of DESIGN.md); called from Rust so that the counting allocator above
+/// docs/contracts/real-time.md); called from Rust so that the counting allocator above
 /// sees libfailpatch's allocations. iceoryx2 0.10 itself makes one per request: every
 /// loan (`Client::loan_slice_uninit`) wraps the chunk's shared state in an `Rc`
 /// (`ChunkMutSharedState::new`), so one allocation per call is the floor today.

@@ -1,4 +1,4 @@
-"""Python client for the failpatch sidecar (DESIGN.md, contract 3: shared memory, iceoryx2 0.10).
+"""Python client for the failpatch sidecar (contract 3, docs/contracts/3-shared-memory.md: iceoryx2 0.10).
 
     pip install iceoryx2==0.10.0 numpy
     failpatch sidecar --reb reb.safetensors            # in another process

@@ -1,4 +1,4 @@
-//! The `failpatch` command line (contract 0 in DESIGN.md).
+//! The `failpatch` command line (contract 0, docs/contracts/0-cli.md).
 //!
 //! Exit status 0 on success; on failure one line `failpatch: error: ...` on stderr and
 //! status 1 (2 for usage errors, from clap).

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Generator of the pi0.5-shaped test policy (contract 2, `failpatch-policy` version 1).
 
-Written from tests/reference/TEST_POLICY.md and the project spec DESIGN.md only (no Rust code
+Written from tests/reference/TEST_POLICY.md and docs/contracts/2-policy-export.md only (no Rust code
 was read). Builds the ONNX graphs with `onnx.helper` (opset 17, IR version 8) so that both
 onnxruntime 1.31 and tract-onnx 0.23 load them. Depends on numpy and onnx.
 

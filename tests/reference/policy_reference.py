@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Independent reference for one action chunk of a contract-2 policy (`failpatch-policy` v1).
 
-Written from the project spec DESIGN.md (contract 2) and tests/reference/TEST_POLICY.md only (no
+Written from docs/contracts/2-policy-export.md and tests/reference/TEST_POLICY.md only (no
 Rust code was read). The graphs run in onnxruntime (CPU, no graph optimisation, one
 thread); everything else is numpy in float64:
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Independent numpy reference for the FailPatch Residual Expert Bank (REB) patch.
 
-Written from the project spec FAILPATCH.md and DESIGN.md "Contract 1" only (no Rust code was
+Written from docs/method.md and docs/contracts/1-reb-weights.md only (no Rust code was
 read). Depends on numpy and the standard library.
 
 Math (all in float64, from the values exactly as stored in the weight file):

@@ -2,7 +2,7 @@
 """Independent float64 numpy reference for the FailPatch training objective
 (Preserve - Redirect - Trust), used by trainer/tests/loss_reference.rs.
 
-Written from the project spec FAILPATCH.md ("Training"), DESIGN.md "Contract 1" and the
+Written from docs/method.md ("Training"), docs/contracts/1-reb-weights.md and the
 conventions stated in the `//!` module doc of trainer/src/loss.rs only (no function body of
 the trainer was read). Depends on numpy and the standard library.
 

@@ -1,4 +1,4 @@
-//! The Preserve-Redirect-Trust objective (FAILPATCH.md, "Training"), term by term.
+//! The Preserve-Redirect-Trust objective (docs/method.md, "Training"), term by term.
 //!
 //! Conventions, for one chunk with rows `Z_t` (t = 1..H) and expert residuals
 //! `dh_k = s * dZ_k` (k = 1..K; the Null route k = 0 has `dh_0 = 0`):
@@ -36,7 +36,7 @@ const NORM_EPS: f64 = 1e-12;
 /// Logit given to the Null route while it is disabled.
 const MASKED_LOGIT: f32 = -1e9;
 
-/// The weights and constants of the objective (the defaults table of FAILPATCH.md).
+/// The weights and constants of the objective (the defaults table of docs/method.md).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LossWeights {
     /// lambda_rd: demo router cross-entropy.

@@ -2,7 +2,7 @@
 //! experts, with the frozen action projection `W_v` alongside. Saved in contract 1's
 //! format (`failpatch-reb` version 1), so the runtime loads it unchanged.
 //!
-//! Shapes (FAILPATCH.md): `Z` `[B, H, d]`; pooled `h = mean_t Z_t` `[B, d]`;
+//! Shapes (docs/method.md): `Z` `[B, H, d]`; pooled `h = mean_t Z_t` `[B, d]`;
 //! `logits = LN(h) W_r^T + b_r` `[B, K+1]`; expert k: `dZ_k = s * W_down,k [SiLU(W_gate,k Z) * (W_up,k Z)]`
 //! on every row; `v = Z' W_v^T + b_v`.
 

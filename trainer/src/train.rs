@@ -64,7 +64,7 @@ impl Objective {
     }
 }
 
-/// Everything a training run is configured by (defaults: FAILPATCH.md's table, where it
+/// Everything a training run is configured by (defaults: docs/method.md's table, where it
 /// has a value; the optimiser settings are ours).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {

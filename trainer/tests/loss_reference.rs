@@ -1,5 +1,5 @@
 //! The Preserve-Redirect-Trust objective against the independent float64 numpy reference
-//! (`tests/reference/trainer_loss_reference.py`, written from FAILPATCH.md and the
+//! (`tests/reference/trainer_loss_reference.py`, written from docs/method.md and the
 //! conventions of `loss.rs`'s module doc only).
 //!
 //! The reference writes a contract-1 REB (non-zero down projections, layer-norm eps 1e-3 and

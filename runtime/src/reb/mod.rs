@@ -1,6 +1,6 @@
 //! The Residual Expert Bank: weights, router, experts and the Top-1 patch.
 //!
-//! The math is FAILPATCH.md, inference steps 1-5: mean-pool the chunk's action hidden
+//! The math is docs/method.md, inference steps 1-5: mean-pool the chunk's action hidden
 //! states, LayerNorm, router logits and softmax, Top-1 route (ties to the lowest index,
 //! route 0 is the parameter-free Null route), the selected SwiGLU expert on every row
 //! with residual scale `s`, then the frozen projection `W_v`.

@@ -1,7 +1,7 @@
 //! ONNX exports of the REB patch (opset 17, f32), as the peer that ONNX Runtime runs in
 //! `failpatch bench` and in the cross-engine tests.
 //!
-//! Both variants compute FAILPATCH.md inference steps 1-5 exactly for every route,
+//! Both variants compute docs/method.md inference steps 1-5 exactly for every route,
 //! including the Null route (route 0): the output of the Null route is `Z` itself.
 //! - [`OnnxVariant::Top1`]: the router, then `If(route > 0)`: the then-branch gathers
 //!   expert `route - 1` from the stacked weights (`[K, d, d_e]`, ...) and applies it; the

@@ -1,4 +1,4 @@
-//! The Top-1 patch of one chunk's action hidden states (FAILPATCH.md, steps 1-5).
+//! The Top-1 patch of one chunk's action hidden states (docs/method.md, steps 1-5).
 //!
 //! A [`Patcher`] owns scratch for up to `max_rows` rows, allocated in [`Patcher::new`],
 //! so [`Patcher::patch`] performs no heap allocation and no syscall. It belongs to one
@@ -435,7 +435,7 @@ impl Patcher {
     }
 }
 
-/// LayerNorm, router logits, softmax and the route (FAILPATCH.md steps 2-3).
+/// LayerNorm, router logits, softmax and the route (docs/method.md steps 2-3).
 fn route(reb: &Reb, pooled: &[f32], normed: &mut [f32], mode: RouteMode) -> PatchInfo {
     let router = &reb.router;
     let d = pooled.len();
