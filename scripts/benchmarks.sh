@@ -13,7 +13,7 @@ if [[ ! -x .venv/bin/python ]]; then
   python3 -m venv .venv
   .venv/bin/pip install --quiet -r tests/reference/requirements.txt
 fi
-cargo build --release --locked -p failpatch --bin failpatch
+cargo build --release --locked -p failpatch-cli --bin failpatch
 rm -rf "$out" && mkdir -p "$out/plots"
 bin=target/release/failpatch
 run_all="failpatch bench --scenario all --iters $iters --json $out/all.json --plots $out/plots/all"

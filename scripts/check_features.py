@@ -23,14 +23,17 @@ PAIRS = [
     (["build", "--release"], ["build", "--release", "--workspace"]),
     # scripts/test.sh (`ci` profile): the builds and the nested builds of the tests.
     (["build", "--workspace", "--profile", "ci"], ["test", "--workspace", "--no-run", "--profile", "ci"]),
-    (["build", "-p", "failpatch", "--lib", "--bin", "failpatch", "--profile", "ci"],
+    (["build", "-p", "failpatch", "--lib", "--profile", "ci"],
+     ["test", "--workspace", "--no-run", "--profile", "ci"]),
+    (["build", "-p", "failpatch-cli", "--bin", "failpatch", "--profile", "ci"],
      ["test", "--workspace", "--no-run", "--profile", "ci"]),
     (["build", "-p", "failpatch-ort-plugin", "--profile", "ci"],
      ["test", "--workspace", "--no-run", "--profile", "ci"]),
     (["build", "-p", "failpatch-trainer", "--profile", "ci"],
      ["test", "--workspace", "--no-run", "--profile", "ci"]),
-    # Developers: `cargo build -p failpatch` next to `cargo test`.
+    # Developers: `cargo build -p failpatch` and `cargo run` next to `cargo test`.
     (["build", "-p", "failpatch"], ["test", "--workspace", "--no-run"]),
+    (["build"], ["test", "--workspace", "--no-run"]),
 ]
 
 

@@ -9,8 +9,8 @@
 //! harness kills with SIGKILL and restarts while the program runs, plus a check that
 //! `fp_shm_client_patch` allocates nothing, served or timed out.
 //!
-//! The test builds what it needs itself (`cargo build -p failpatch --lib --bin
-//! failpatch`; cargo releases its build lock before it runs the tests, so this nested
+//! The test builds what it needs itself (`cargo build -p failpatch --lib` and `-p
+//! failpatch-cli --bin failpatch`; cargo releases its build lock before it runs the tests, so this nested
 //! build does not wait on the outer one), into the same target directory and profile as
 //! this test. `FAILPATCH_C_ABI_NO_BUILD=1` skips the build (then the artefacts must
 //! exist). The deadline test links an optimised library (this test's own under an
@@ -30,6 +30,8 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{mpsc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
+#[path = "../runtime/tests/common/bins.rs"]
+mod bins;
 #[path = "../runtime/tests/common/counting_alloc.rs"]
 mod counting_alloc;
 use counting_alloc::allocations;
@@ -59,61 +61,11 @@ impl Env {
     }
 }
 
-fn cargo() -> PathBuf {
-    std::env::var_os("CARGO")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("cargo"))
-}
-
-/// `target/<profile>` of this test executable (`target/<profile>/deps/c_abi-<hash>`).
-fn profile_dir() -> PathBuf {
-    let exe = std::env::current_exe().expect("current_exe");
-    let deps = exe.parent().expect("deps dir");
-    assert_eq!(
-        deps.file_name().and_then(|n| n.to_str()),
-        Some("deps"),
-        "unexpected test executable location {}",
-        exe.display()
-    );
-    deps.parent().expect("profile dir").to_path_buf()
-}
-
-/// The cargo arguments selecting the profile whose output directory is `dir`.
-fn profile_args(dir: &Path) -> Vec<String> {
-    match dir.file_name().and_then(|n| n.to_str()) {
-        Some("debug") => vec![],
-        Some("release") => vec!["--release".into()],
-        Some(other) => vec!["--profile".into(), other.into()],
-        None => panic!("profile dir {}", dir.display()),
+/// Builds `package`'s `what` for the profile of `dir`, unless FAILPATCH_C_ABI_NO_BUILD is set.
+fn cargo_build(dir: &Path, package: &str, what: &[&str]) {
+    if std::env::var_os("FAILPATCH_C_ABI_NO_BUILD").is_none() {
+        bins::cargo_build_for(dir, package, what);
     }
-}
-
-/// Builds the failpatch library (and the CLI) for the profile of `dir`.
-fn cargo_build(root: &Path, target_dir: &Path, dir: &Path, what: &[&str]) {
-    if std::env::var_os("FAILPATCH_C_ABI_NO_BUILD").is_some() {
-        return;
-    }
-    let began = Instant::now();
-    let out = Command::new(cargo())
-        .current_dir(root)
-        .args(["build", "--locked", "-p", "failpatch"])
-        .args(what)
-        .args(profile_args(dir))
-        .arg("--target-dir")
-        .arg(target_dir)
-        .stdin(Stdio::null())
-        .output()
-        .expect("run cargo build");
-    assert!(
-        out.status.success(),
-        "cargo build -p failpatch {what:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    eprintln!(
-        "c_abi: cargo build -p failpatch {what:?} ({}) took {:.1} s",
-        dir.display(),
-        began.elapsed().as_secs_f64()
-    );
 }
 
 fn env() -> &'static Env {
@@ -125,14 +77,10 @@ fn env() -> &'static Env {
             "workspace root {}",
             root.display()
         );
-        let lib_dir = profile_dir();
+        let lib_dir = bins::profile_dir();
         let target_dir = lib_dir.parent().unwrap().to_path_buf();
-        cargo_build(
-            &root,
-            &target_dir,
-            &lib_dir,
-            &["--lib", "--bin", "failpatch"],
-        );
+        cargo_build(&lib_dir, "failpatch", &["--lib"]);
+        cargo_build(&lib_dir, "failpatch-cli", &["--bin", "failpatch"]);
         let cli = lib_dir.join("failpatch");
         for f in [
             lib_dir.join("libfailpatch.so"),
@@ -141,7 +89,7 @@ fn env() -> &'static Env {
         ] {
             assert!(
                 f.is_file(),
-                "{} is missing: run `cargo build -p failpatch --lib --bin failpatch`",
+                "{} is missing: run `cargo build -p failpatch --lib -p failpatch-cli --bin failpatch`",
                 f.display()
             );
         }
@@ -583,7 +531,8 @@ fn valgrind(cmd_args: &[String], exe: &Path) -> Command {
         "--errors-for-leak-kinds=definite,indirect",
         "--quiet",
     ])
-    // Only Rust std's per-thread handle of the main thread (see the file).
+    // Only Rust std's per-thread handle of the main thread, and one optimiser artefact in
+    // tract (see the file).
     .arg(format!(
         "--suppressions={}",
         env().root.join("tests/c/valgrind.supp").display()
@@ -946,7 +895,7 @@ fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
     // test's own; under `dev` it is the release library.
     let release = if env.lib_dir.file_name().is_some_and(|n| n == "debug") {
         let release = env.target_dir.join("release");
-        cargo_build(&env.root, &env.target_dir, &release, &["--lib"]);
+        cargo_build(&release, "failpatch", &["--lib"]);
         release
     } else {
         env.lib_dir.clone()

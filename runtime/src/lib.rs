@@ -7,11 +7,10 @@
 
 pub mod backend;
 pub mod controller;
+pub mod export;
 pub mod ffi;
 pub mod kernels;
-pub mod latency;
-pub mod latency_plot;
-mod onnx_proto;
+pub mod onnx_proto;
 pub mod policy;
 pub mod reb;
 pub mod shm;

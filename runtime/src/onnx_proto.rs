@@ -1,25 +1,43 @@
 //! Small builders for ONNX protobuf messages (`tract_onnx::pb`, prost), shared by the
-//! generated test policy and the REB's ONNX export.
+//! REB's ONNX export, the generated test policy (`failpatch-testkit`) and the tests.
 
 use prost::Message;
 use tract_onnx::pb::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
-    AttributeProto, GraphProto, ModelProto, OperatorSetIdProto, TensorProto, TensorShapeProto,
-    TypeProto, ValueInfoProto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
 };
 
 /// The ONNX opset every generated model imports.
-pub(crate) const ONNX_OPSET: i64 = 17;
+pub const ONNX_OPSET: i64 = 17;
 
 /// One dimension of a value info: a fixed size or a named symbolic one.
-pub(crate) enum Dim {
+pub enum Dim {
     /// A fixed size.
     Fixed(usize),
     /// A symbolic dimension (`dim_param`).
     Param(&'static str),
 }
 
-pub(crate) fn attr_int(name: &str, i: i64) -> AttributeProto {
+/// A node `name` running `op` on `inputs`, writing `outputs`.
+pub fn node(
+    name: String,
+    op: &str,
+    inputs: &[&str],
+    outputs: &[&str],
+    attribute: Vec<AttributeProto>,
+) -> NodeProto {
+    NodeProto {
+        name,
+        op_type: op.into(),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: outputs.iter().map(|s| s.to_string()).collect(),
+        attribute,
+        ..Default::default()
+    }
+}
+
+pub fn attr_int(name: &str, i: i64) -> AttributeProto {
     AttributeProto {
         name: name.into(),
         r#type: AttributeType::Int as i32,
@@ -28,7 +46,7 @@ pub(crate) fn attr_int(name: &str, i: i64) -> AttributeProto {
     }
 }
 
-pub(crate) fn attr_ints(name: &str, ints: &[i64]) -> AttributeProto {
+pub fn attr_ints(name: &str, ints: &[i64]) -> AttributeProto {
     AttributeProto {
         name: name.into(),
         r#type: AttributeType::Ints as i32,
@@ -37,7 +55,7 @@ pub(crate) fn attr_ints(name: &str, ints: &[i64]) -> AttributeProto {
     }
 }
 
-pub(crate) fn attr_float(name: &str, f: f32) -> AttributeProto {
+pub fn attr_float(name: &str, f: f32) -> AttributeProto {
     AttributeProto {
         name: name.into(),
         r#type: AttributeType::Float as i32,
@@ -46,7 +64,7 @@ pub(crate) fn attr_float(name: &str, f: f32) -> AttributeProto {
     }
 }
 
-pub(crate) fn attr_tensor(name: &str, t: TensorProto) -> AttributeProto {
+pub fn attr_tensor(name: &str, t: TensorProto) -> AttributeProto {
     AttributeProto {
         name: name.into(),
         r#type: AttributeType::Tensor as i32,
@@ -55,7 +73,7 @@ pub(crate) fn attr_tensor(name: &str, t: TensorProto) -> AttributeProto {
     }
 }
 
-pub(crate) fn attr_graph(name: &str, g: GraphProto) -> AttributeProto {
+pub fn attr_graph(name: &str, g: GraphProto) -> AttributeProto {
     AttributeProto {
         name: name.into(),
         r#type: AttributeType::Graph as i32,
@@ -68,7 +86,7 @@ fn dims_i64(dims: &[usize]) -> Vec<i64> {
     dims.iter().map(|&x| x as i64).collect()
 }
 
-pub(crate) fn tensor_f32(name: &str, dims: &[usize], values: Vec<f32>) -> TensorProto {
+pub fn tensor_f32(name: &str, dims: &[usize], values: Vec<f32>) -> TensorProto {
     debug_assert_eq!(dims.iter().product::<usize>(), values.len());
     TensorProto {
         name: name.into(),
@@ -79,7 +97,7 @@ pub(crate) fn tensor_f32(name: &str, dims: &[usize], values: Vec<f32>) -> Tensor
     }
 }
 
-pub(crate) fn tensor_i64(name: &str, dims: &[usize], values: &[i64]) -> TensorProto {
+pub fn tensor_i64(name: &str, dims: &[usize], values: &[i64]) -> TensorProto {
     TensorProto {
         name: name.into(),
         dims: dims_i64(dims),
@@ -90,7 +108,7 @@ pub(crate) fn tensor_i64(name: &str, dims: &[usize], values: &[i64]) -> TensorPr
 }
 
 /// A tensor value info with element type `elem` and shape `dims`.
-pub(crate) fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoProto {
+pub fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoProto {
     let dim = dims
         .iter()
         .map(|x| tensor_shape_proto::Dimension {
@@ -115,13 +133,13 @@ pub(crate) fn value_info(name: &str, elem: DataType, dims: &[Dim]) -> ValueInfoP
 }
 
 /// A value info with fixed dimensions only.
-pub(crate) fn fixed_value_info(name: &str, elem: DataType, dims: &[usize]) -> ValueInfoProto {
+pub fn fixed_value_info(name: &str, elem: DataType, dims: &[usize]) -> ValueInfoProto {
     let dims: Vec<Dim> = dims.iter().map(|&n| Dim::Fixed(n)).collect();
     value_info(name, elem, &dims)
 }
 
 /// `graph` as a serialised model (IR 8, [`ONNX_OPSET`]), produced by failpatch.
-pub(crate) fn model_bytes(graph: GraphProto) -> Vec<u8> {
+pub fn model_bytes(graph: GraphProto) -> Vec<u8> {
     ModelProto {
         ir_version: 8,
         opset_import: vec![OperatorSetIdProto {

@@ -4,8 +4,8 @@
 
 use failpatch::backend::BackendKind;
 use failpatch::controller::{Controller, ControllerOptions, TickStatus};
-use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
 use failpatch::policy::{Policy, TensorData};
+use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use std::time::{Duration, Instant};
 
 #[path = "common/counting_alloc.rs"]

@@ -2,6 +2,9 @@
 //! cases it generates: several shapes, F32/BF16/F16 weights, natural and forced routes,
 //! ties, the norm guard, residual scale and eps. Every kernel is checked.
 
+#[path = "common/bins.rs"]
+mod bins;
+
 #[path = "../../tests/common/mod.rs"]
 mod common;
 
@@ -154,7 +157,7 @@ fn cli_patch_matches_the_numpy_reference() {
     let dir = dir.path();
     for case in cases(dir).iter().filter(|c| c.max_patch_norm.is_none()) {
         let out = dir.join(format!("{}.cli.safetensors", case.name));
-        let status = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        let status = Command::new(bins::failpatch_cli())
             .args(["patch", "--reb"])
             .arg(dir.join(&case.reb))
             .arg("--hidden")
@@ -200,7 +203,7 @@ fn init_reb_files_of_any_shape_agree_with_the_reference() {
     for (i, &(d, d_e, k, a, h, dtype)) in shapes.iter().enumerate() {
         let reb = dir.join(format!("r{i}.safetensors"));
         let run = |args: &[&str]| {
-            let out = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+            let out = Command::new(bins::failpatch_cli())
                 .args(args)
                 .output()
                 .unwrap();

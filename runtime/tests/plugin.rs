@@ -7,21 +7,20 @@
 //! does not build (and a nested `cargo build` would wait on the lock `cargo test` holds):
 //! `scripts/test.sh` builds it first with `cargo build -p failpatch-ort-plugin`.
 
+#[path = "common/bins.rs"]
+mod bins;
+
 use failpatch::backend::plugin::{self, PluginBackend, PluginLibrary};
 use failpatch::backend::{BackendError, BackendKind, BackendSpec, PolicyBackend};
-use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
+use failpatch::onnx_proto;
 use failpatch::policy::{Chunk, Noise, Observation, Policy, PolicyError, PolicyExport, TensorData};
-use prost::Message;
+use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use safetensors::tensor::{Dtype, TensorView};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
-use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
-};
+use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, NodeProto};
 
 /// Agreement with the in-process (tract) result, absolute, on normalised actions and Z.
 const TOLERANCE: f32 = 1e-4;
@@ -101,67 +100,23 @@ fn c_plugins() -> &'static CPlugins {
     })
 }
 
-/// `target/<profile>/libfailpatch_ort_plugin.so`, next to this test's `deps/` directory,
-/// brought up to date once per test process with `$CARGO build -p failpatch-ort-plugin`.
-///
-/// cargo 1.95 does not hold the build-directory lock while tests run, so the nested build
-/// does not deadlock (checked); should a cargo hold it, the build is abandoned after
-/// 10 minutes with a clear message. `scripts/test.sh` builds the plugin before
-/// `cargo test`, so the nested build is normally a no-op.
+/// `target/<profile>/libfailpatch_ort_plugin.so` next to this test's `deps/` directory,
+/// brought up to date once per test process with `cargo build -p failpatch-ort-plugin`
+/// for this test's profile (scripts/test.sh builds it first, so that is normally a no-op).
 fn ort_plugin() -> PathBuf {
-    static PATH: OnceLock<PathBuf> = OnceLock::new();
-    PATH.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test executable path");
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>/deps/<test>");
-        let name = format!(
-            "{}failpatch_ort_plugin{}",
-            std::env::consts::DLL_PREFIX,
-            std::env::consts::DLL_SUFFIX
-        );
-        let path = profile_dir.join(name);
-        let hint = "build it with `cargo build -p failpatch-ort-plugin` (same profile as the tests; scripts/test.sh does)";
-        if let Some(cargo) = std::env::var_os("CARGO") {
-            let mut build = Command::new(cargo);
-            build.args(["build", "-p", "failpatch-ort-plugin"]);
-            // The profile whose output directory this test runs from (`debug` is `dev`).
-            match profile_dir.file_name().and_then(|n| n.to_str()) {
-                Some("debug") | None => {}
-                Some(profile) => {
-                    build.args(["--profile", profile]);
-                }
-            }
-            if let Some(target) = profile_dir.parent() {
-                build.env("CARGO_TARGET_DIR", target);
-            }
-            // stderr goes to a file: a pipe read only at the end could fill up and block.
-            let log = tempfile::NamedTempFile::new().expect("temp file");
-            let mut child = build
-                .current_dir(root())
-                .stdout(std::process::Stdio::null())
-                .stderr(log.reopen().expect("reopen the log"))
-                .spawn()
-                .expect("run cargo");
-            let started = std::time::Instant::now();
-            let status = loop {
-                if let Some(status) = child.try_wait().expect("wait for cargo") {
-                    break status;
-                }
-                if started.elapsed() > std::time::Duration::from_secs(600) {
-                    let _ = child.kill();
-                    panic!("`cargo build -p failpatch-ort-plugin` did not finish in 10 minutes (waiting on the cargo lock?): {hint}");
-                }
-                std::thread::sleep(std::time::Duration::from_millis(100));
-            };
-            let stderr = std::fs::read_to_string(log.path()).unwrap_or_default();
-            assert!(status.success(), "cargo build -p failpatch-ort-plugin failed:\n{stderr}");
-        }
-        assert!(path.is_file(), "{} is missing: {hint}", path.display());
-        path
-    })
-    .clone()
+    let dir = bins::profile_dir();
+    bins::cargo_build_for(&dir, "failpatch-ort-plugin", &["--lib"]);
+    let path = dir.join(format!(
+        "{}failpatch_ort_plugin{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    ));
+    assert!(
+        path.is_file(),
+        "{} is missing: build it with `cargo build -p failpatch-ort-plugin` (the tests' profile)",
+        path.display()
+    );
+    path
 }
 
 // ---------------------------------------------------------------------------------------
@@ -197,60 +152,8 @@ impl SplitMix {
     }
 }
 
-fn value_info(name: &str, elem: DataType, dims: &[usize]) -> ValueInfoProto {
-    let dim = dims
-        .iter()
-        .map(|&x| tensor_shape_proto::Dimension {
-            value: Some(tensor_shape_proto::dimension::Value::DimValue(x as i64)),
-            ..Default::default()
-        })
-        .collect();
-    ValueInfoProto {
-        name: name.into(),
-        r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
-                elem_type: elem as i32,
-                shape: Some(TensorShapeProto { dim }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
-fn initializer(name: &str, dims: &[usize], values: Vec<f32>) -> TensorProto {
-    TensorProto {
-        name: name.into(),
-        dims: dims.iter().map(|&d| d as i64).collect(),
-        data_type: DataType::Float as i32,
-        float_data: values,
-        ..Default::default()
-    }
-}
-
 fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
-    NodeProto {
-        name: format!("{op}_{output}"),
-        op_type: op.into(),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: vec![output.into()],
-        attribute,
-        ..Default::default()
-    }
-}
-
-fn model(graph: GraphProto) -> Vec<u8> {
-    ModelProto {
-        ir_version: 8,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 17,
-        }],
-        producer_name: "failpatch-plugin-test".into(),
-        graph: Some(graph),
-        ..Default::default()
-    }
-    .encode_to_vec()
+    onnx_proto::node(format!("{op}_{output}"), op, inputs, &[output], attribute)
 }
 
 /// Writes the analytic policy (prefix `ctx = c + mean(image_0) * k`, step
@@ -269,23 +172,21 @@ fn write_analytic_policy(dir: &Path) {
                 "ReduceMean",
                 &["image_0"],
                 "mean",
-                vec![AttributeProto {
-                    name: "keepdims".into(),
-                    r#type: AttributeType::Int as i32,
-                    i: 0,
-                    ..Default::default()
-                }],
+                vec![onnx_proto::attr_int("keepdims", 0)],
             ),
             node("Mul", &["mean", "k"], "mk", vec![]),
             node("Add", &["mk", "c"], "ctx", vec![]),
         ],
-        initializer: vec![initializer("k", &[D], k), initializer("c", &[D], c)],
-        input: vec![value_info(
+        initializer: vec![
+            onnx_proto::tensor_f32("k", &[D], k),
+            onnx_proto::tensor_f32("c", &[D], c),
+        ],
+        input: vec![onnx_proto::fixed_value_info(
             "image_0",
             DataType::Float,
             &[1, 3, IMAGE, IMAGE],
         )],
-        output: vec![value_info("ctx", DataType::Float, &[D])],
+        output: vec![onnx_proto::fixed_value_info("ctx", DataType::Float, &[D])],
         ..Default::default()
     };
     let step = GraphProto {
@@ -297,17 +198,24 @@ fn write_analytic_policy(dir: &Path) {
             node("Add", &["pre0", "ctx"], "pre", vec![]),
             node("Tanh", &["pre"], "action_hidden", vec![]),
         ],
-        initializer: vec![initializer("W", &[A, D], w), initializer("u", &[D], u)],
-        input: vec![
-            value_info("ctx", DataType::Float, &[D]),
-            value_info("x_t", DataType::Float, &[1, H, A]),
-            value_info("timestep", DataType::Float, &[1]),
+        initializer: vec![
+            onnx_proto::tensor_f32("W", &[A, D], w),
+            onnx_proto::tensor_f32("u", &[D], u),
         ],
-        output: vec![value_info("action_hidden", DataType::Float, &[1, H, D])],
+        input: vec![
+            onnx_proto::fixed_value_info("ctx", DataType::Float, &[D]),
+            onnx_proto::fixed_value_info("x_t", DataType::Float, &[1, H, A]),
+            onnx_proto::fixed_value_info("timestep", DataType::Float, &[1]),
+        ],
+        output: vec![onnx_proto::fixed_value_info(
+            "action_hidden",
+            DataType::Float,
+            &[1, H, D],
+        )],
         ..Default::default()
     };
-    std::fs::write(dir.join("prefix.onnx"), model(prefix)).unwrap();
-    std::fs::write(dir.join("step.onnx"), model(step)).unwrap();
+    std::fs::write(dir.join("prefix.onnx"), onnx_proto::model_bytes(prefix)).unwrap();
+    std::fs::write(dir.join("step.onnx"), onnx_proto::model_bytes(step)).unwrap();
 
     let mut rng = SplitMix(SEED + 100);
     let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
@@ -848,7 +756,7 @@ fn write_observation(path: &Path, obs: &Observation) {
 }
 
 fn cli_actions(policy: &Path, obs: &Path, backend: &str, out: &Path) -> Vec<f32> {
-    let o = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+    let o = Command::new(bins::failpatch_cli())
         .args(["run", "--seed", "7", "--backend", backend, "--policy"])
         .arg(policy)
         .arg("--obs")
@@ -910,7 +818,7 @@ fn cli_run_with_a_plugin_backend_matches_the_built_in_backends() {
             "{plugin} vs {builtin}: max difference {diff}"
         );
     }
-    let o = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+    let o = Command::new(bins::failpatch_cli())
         .args([
             "run",
             "--backend",

@@ -4,6 +4,9 @@
 //! no-prefix and other-shaped policies, with and without a REB; and every malformed
 //! policy directory gets a typed error.
 
+#[path = "common/bins.rs"]
+mod bins;
+
 #[path = "../../tests/common/mod.rs"]
 mod common;
 
@@ -386,7 +389,7 @@ fn cli_run_writes_contract_0_outputs_and_explains_a_missing_ort_library() {
         let out = out_dir
             .path()
             .join(format!("{}.safetensors", backend.name()));
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        let o = std::process::Command::new(bins::failpatch_cli())
             .args(["run", "--backend", backend.name(), "--policy"])
             .arg(&case.policy)
             .arg("--reb")
@@ -410,7 +413,7 @@ fn cli_run_writes_contract_0_outputs_and_explains_a_missing_ort_library() {
         );
     }
     if cfg!(feature = "ort") {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        let o = std::process::Command::new(bins::failpatch_cli())
             .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
             .args(["run", "--backend", "ort", "--policy"])
             .arg(&case.policy)
@@ -435,9 +438,12 @@ fn cli_run_writes_contract_0_outputs_and_explains_a_missing_ort_library() {
 #[test]
 fn the_rust_generated_test_policy_matches_the_reference() {
     let dir = tempfile::tempdir().unwrap();
-    let bin = env!("CARGO_BIN_EXE_failpatch");
+    let bin = bins::failpatch_cli();
     let run = |args: &[&str]| {
-        let o = std::process::Command::new(bin).args(args).output().unwrap();
+        let o = std::process::Command::new(&bin)
+            .args(args)
+            .output()
+            .unwrap();
         assert!(
             o.status.success(),
             "{args:?}: {}",

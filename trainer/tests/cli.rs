@@ -2,6 +2,9 @@
 //! forwarding `failpatch synth-bench ...` to `failpatch-trainer`, and clear errors for
 //! inconsistent inputs.
 
+#[path = "../../runtime/tests/common/bins.rs"]
+mod bins;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -9,24 +12,10 @@ fn trainer() -> Command {
     Command::new(env!("CARGO_BIN_EXE_failpatch-trainer"))
 }
 
-/// The runtime's `failpatch` binary next to the trainer's, brought up to date once by
-/// `cargo build` (it is another package's binary, so cargo does not build it for us).
+/// The `failpatch` command line (another package's binary, so cargo does not build it
+/// for this test): built for this test's profile.
 fn failpatch() -> PathBuf {
-    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BUILT
-        .get_or_init(|| {
-            let dir = Path::new(env!("CARGO_BIN_EXE_failpatch-trainer"))
-                .parent()
-                .unwrap()
-                .to_path_buf();
-            let status = Command::new(env!("CARGO"))
-                .args(["build", "-p", "failpatch", "--bin", "failpatch"])
-                .status()
-                .expect("run cargo build");
-            assert!(status.success(), "cargo build -p failpatch failed");
-            dir.join("failpatch")
-        })
-        .clone()
+    bins::failpatch_cli()
 }
 
 fn ok(out: Output) -> String {

@@ -3,10 +3,13 @@
 //! runtime's `failpatch run --reb` patches with the trained REB; `failpatch trace` draws
 //! the route traces of the rollouts.
 
+#[path = "../../runtime/tests/common/bins.rs"]
+mod bins;
+
 use failpatch::backend::BackendKind;
-use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
 use failpatch::policy::{ElemType, Observation, Policy, TensorData};
 use failpatch::reb::Rng;
+use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use failpatch_trainer::data::{DemoSet, Labels, RolloutLabel, RolloutSet};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
@@ -121,16 +124,7 @@ fn write_episode(
 }
 
 fn failpatch() -> PathBuf {
-    let dir = Path::new(env!("CARGO_BIN_EXE_failpatch-trainer"))
-        .parent()
-        .unwrap()
-        .to_path_buf();
-    let status = Command::new(env!("CARGO"))
-        .args(["build", "-p", "failpatch", "--bin", "failpatch"])
-        .status()
-        .expect("run cargo build");
-    assert!(status.success());
-    dir.join("failpatch")
+    bins::failpatch_cli()
 }
 
 #[test]

@@ -2,9 +2,9 @@
 //! (tract, ONNX Runtime, and later plugins); the flow loop and the REB stay in
 //! [`crate::policy`].
 
-use crate::policy::graph::PreparedGraph;
-use crate::policy::manifest::InputSpec;
-use crate::policy::Observation;
+use crate::export::graph::PreparedGraph;
+use crate::export::manifest::InputSpec;
+use crate::export::Observation;
 use std::path::PathBuf;
 
 #[cfg(feature = "ort")]

@@ -3,9 +3,9 @@
 //! (`onnxruntime/capi/libonnxruntime.so.*`); nothing is downloaded at build time.
 
 use super::{BackendError, BackendSpec, PolicyBackend, TIMESTEP, X_T};
-use crate::policy::graph::PreparedGraph;
-use crate::policy::observation::TensorData;
-use crate::policy::Observation;
+use crate::export::graph::PreparedGraph;
+use crate::export::observation::TensorData;
+use crate::export::Observation;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::{Session, SessionInputValue};
 use ort::value::{DynValue, TensorRef};

@@ -9,9 +9,9 @@
 //! manifest's `prefix.onnx`, which belongs to the built-in backends, does not matter here.
 
 use super::{BackendError, BackendSpec, PolicyBackend};
-use crate::policy::manifest::{ElemType, InputSpec};
-use crate::policy::observation::TensorData;
-use crate::policy::Observation;
+use crate::export::manifest::{ElemType, InputSpec};
+use crate::export::observation::TensorData;
+use crate::export::Observation;
 use failpatch_plugin_abi as abi;
 use std::ffi::{c_char, c_void, CString};
 use std::path::{Path, PathBuf};

@@ -3,10 +3,10 @@
 //! state, so tract reuses its buffers between steps.
 
 use super::{BackendError, BackendSpec, PolicyBackend, TIMESTEP, X_T};
-use crate::policy::graph::PreparedGraph;
-use crate::policy::manifest::{ElemType, InputSpec};
-use crate::policy::observation::TensorData;
-use crate::policy::Observation;
+use crate::export::graph::PreparedGraph;
+use crate::export::manifest::{ElemType, InputSpec};
+use crate::export::observation::TensorData;
+use crate::export::Observation;
 use std::path::PathBuf;
 use tract_onnx::prelude::*;
 
@@ -71,7 +71,7 @@ impl Graph {
         let mut proto = onnx
             .proto_model_for_read(&mut &graph.bytes[..])
             .map_err(|e| load_err(graph, e))?;
-        crate::policy::graph::cumsum_in_int32(&mut proto);
+        crate::export::graph::cumsum_in_int32(&mut proto);
         let mut model = onnx
             .model_for_proto_model(&proto)
             .map_err(|e| load_err(graph, format!("{e:?}")))?;

@@ -7,13 +7,11 @@
 //! unnormalised per dimension `j < len(q01)` as `(x + 1) / 2 * (q99 - q01 + 1e-6) + q01`
 //! and the `robot_action_dims` columns are kept in order.
 
-pub mod graph;
-pub mod manifest;
-pub mod observation;
-pub mod test_policy;
-
-pub use manifest::{ElemType, InputSpec, Manifest, ManifestError};
-pub use observation::{InputTensor, Observation, ObservationError, TensorData};
+// The export format lives below this module and the backends (crate::export); its
+// modules and types stay reachable here, where users of the policy look for them.
+pub use crate::export::{graph, manifest, observation};
+pub use crate::export::{ElemType, InputSpec, InputTensor, Manifest, ManifestError};
+pub use crate::export::{Observation, ObservationError, TensorData};
 
 use crate::backend::{self, BackendError, BackendKind, BackendSpec, PolicyBackend, TIMESTEP, X_T};
 use crate::kernels::{Kernel, PackedMatrix};

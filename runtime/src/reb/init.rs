@@ -120,7 +120,8 @@ impl Rng {
 }
 
 impl NamedTensor {
-    fn new(name: impl Into<String>, shape: Vec<usize>, values: Vec<f32>) -> Self {
+    /// A tensor `name` of `shape` holding the row-major `values`.
+    pub fn new(name: impl Into<String>, shape: Vec<usize>, values: Vec<f32>) -> Self {
         Self {
             name: name.into(),
             shape,
@@ -206,10 +207,7 @@ impl InitOptions {
 
     /// The bytes of a random REB file.
     pub fn to_bytes(&self) -> Result<Vec<u8>, InitError> {
-        let encoded = self.encoded()?;
-        let views = views(&encoded)?;
-        safetensors::serialize(views, Some(reb_metadata()))
-            .map_err(|e| InitError::Write(e.to_string()))
+        reb_bytes(&self.tensors()?, self.dtype)
     }
 
     /// Writes a random REB file.
@@ -221,20 +219,32 @@ impl InitOptions {
     }
 
     fn encoded(&self) -> Result<Vec<EncodedTensor>, InitError> {
-        Ok(self
-            .tensors()?
-            .into_iter()
-            .map(|t| {
-                let (dtype, bytes) = encode(&t.values, self.dtype);
-                EncodedTensor {
-                    name: t.name,
-                    shape: t.shape,
-                    dtype,
-                    bytes,
-                }
-            })
-            .collect())
+        Ok(encoded(&self.tensors()?, self.dtype))
     }
+}
+
+fn encoded(tensors: &[NamedTensor], dtype: WeightDtype) -> Vec<EncodedTensor> {
+    tensors
+        .iter()
+        .map(|t| {
+            let (stored, bytes) = encode(&t.values, dtype);
+            EncodedTensor {
+                name: t.name.clone(),
+                shape: t.shape.clone(),
+                dtype: stored,
+                bytes,
+            }
+        })
+        .collect()
+}
+
+/// The bytes of a REB file (contract 1) holding `tensors`, stored as `dtype`: for
+/// weights made elsewhere, e.g. fitted by `failpatch demo`. Shapes are not checked here;
+/// [`crate::Reb::from_bytes`] checks them when the bytes are loaded.
+pub fn reb_bytes(tensors: &[NamedTensor], dtype: WeightDtype) -> Result<Vec<u8>, InitError> {
+    let encoded = encoded(tensors, dtype);
+    let views = views(&encoded)?;
+    safetensors::serialize(views, Some(reb_metadata())).map_err(|e| InitError::Write(e.to_string()))
 }
 
 /// The metadata every REB file carries.

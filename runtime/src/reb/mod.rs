@@ -10,7 +10,7 @@ mod load;
 pub mod onnx_export;
 mod patcher;
 
-pub use init::{encode, InitError, InitOptions, NamedTensor, Rng, WeightDtype};
+pub use init::{encode, reb_bytes, InitError, InitOptions, NamedTensor, Rng, WeightDtype};
 pub use load::{decode_weights, LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
 pub use onnx_export::{export_reb_onnx, ExportError, OnnxVariant, RebWeights};
 pub use patcher::{

@@ -23,7 +23,7 @@ use crate::onnx_proto::{
     Dim,
 };
 use safetensors::SafeTensors;
-use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, NodeProto};
+use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto};
 
 /// The graph input: the action hidden states `Z`, f32 `[rows, d]`.
 pub const INPUT_HIDDEN: &str = "action_hidden";
@@ -484,14 +484,9 @@ impl Graph {
         attribute: Vec<AttributeProto>,
     ) {
         let name = format!("{op}_{}", self.graph.node.len());
-        self.graph.node.push(NodeProto {
-            name,
-            op_type: op.into(),
-            input: inputs.iter().map(|s| s.to_string()).collect(),
-            output: outputs.iter().map(|s| s.to_string()).collect(),
-            attribute,
-            ..Default::default()
-        });
+        self.graph.node.push(crate::onnx_proto::node(
+            name, op, inputs, outputs, attribute,
+        ));
     }
 
     fn init_f32(&mut self, name: &str, dims: &[usize], values: Vec<f32>) {

@@ -2,8 +2,8 @@
 //! memory: the same `PatchRequest` header and Z, the same `PatchResponse` header and v,
 //! as bytes on a `SOCK_STREAM` socket (native endianness, the `#[repr(C)]` layouts).
 //!
-//! Used by `failpatch bench --scenario shm-roundtrip` and `benches/shm_roundtrip.rs`; not
-//! a supported transport.
+//! Used by `failpatch bench --scenario shm-roundtrip` (the one round-trip harness: the
+//! real sidecar process against this socket's server process); not a supported transport.
 
 use super::wire::{validate_request, PatchRequest, PatchResponse, WIRE_VERSION};
 use crate::reb::MAX_ROUTES;

@@ -9,12 +9,12 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use crate::onnx_proto::{
-    attr_int, attr_ints, attr_tensor, fixed_value_info, model_bytes, tensor_f32, tensor_i64,
+use failpatch::onnx_proto::{
+    self, attr_int, attr_ints, attr_tensor, fixed_value_info, model_bytes, tensor_f32, tensor_i64,
 };
 use safetensors::tensor::{Dtype, TensorView};
 use serde_json::json;
-use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, NodeProto, TensorProto};
+use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, TensorProto};
 
 /// Shapes of the test policy (TEST_POLICY.md); `Default` = the table's defaults.
 #[derive(Clone, Debug)]
@@ -445,14 +445,9 @@ impl GraphBuilder {
     /// Adds a node with explicit output names.
     fn node(&mut self, op: &str, inputs: &[&str], outputs: &[&str], attrs: Vec<AttributeProto>) {
         let name = self.fresh(op);
-        self.graph.node.push(NodeProto {
-            name,
-            op_type: op.into(),
-            input: inputs.iter().map(|s| s.to_string()).collect(),
-            output: outputs.iter().map(|s| s.to_string()).collect(),
-            attribute: attrs,
-            ..Default::default()
-        });
+        self.graph
+            .node
+            .push(onnx_proto::node(name, op, inputs, outputs, attrs));
     }
 
     /// Adds a one-output node and returns its (fresh) output name.
@@ -893,7 +888,7 @@ fn manifest(
 mod tests {
     use super::*;
     use prost::Message;
-    use tract_onnx::pb::ModelProto;
+    use tract_onnx::pb::{ModelProto, NodeProto};
     use tract_onnx::prelude::*;
 
     const ALL: [TestPolicyVariant; 4] = [

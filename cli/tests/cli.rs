@@ -308,16 +308,47 @@ fn errors_are_one_line_with_a_non_zero_status() {
 }
 
 #[test]
-fn demo_runs_and_reports_routes_and_latency() {
-    let o = failpatch(&["demo", "--chunks", "2"]);
+fn demo_shows_null_on_clean_chunks_and_experts_correcting_the_planted_failure() {
+    let o = failpatch(&["demo", "--scenes", "2"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = stdout(&o);
-    assert!(text.contains("[tract] routes per denoising step"), "{text}");
-    assert!(text.contains("chunk 1: routes ["), "{text}");
-    for stage in ["prefix:", "step  :", "patch :", "chunk :"] {
-        assert!(text.contains(stage), "{stage} in {text}");
+    // One line per held-out chunk: routes, change, error base -> patched, deadline margin.
+    let chunks: Vec<&str> = text.lines().filter(|l| l.starts_with("  scene ")).collect();
+    assert_eq!(chunks.len(), 2 * 3, "{text}");
+    for line in &chunks {
+        assert!(line.contains(" ms, margin "), "{line}");
     }
-    assert!(text.contains("p99.9"), "{text}");
+    // Where a clean chunk stays on the Null route, the patch leaves it exactly unchanged.
+    let clean: Vec<&&str> = chunks.iter().filter(|l| l.contains(" clean ")).collect();
+    assert_eq!(clean.len(), 2, "{text}");
+    for line in clean.iter().filter(|l| l.contains("routes 0000000000")) {
+        assert!(line.contains("changed by 0.0000"), "{line}");
+    }
+    // The summary: Null on clean chunks, experts on failing ones, and the error falls.
+    let percent = |after: &str| -> f64 {
+        let rest = &text[text
+            .find(after)
+            .unwrap_or_else(|| panic!("{after:?} in {text}"))
+            + after.len()..];
+        rest.trim_start()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    assert!(percent("kept the Null route on") >= 90.0, "{text}");
+    assert!(percent("took an expert on") >= 90.0, "{text}");
+    let fell = &text[text.find("fell from ").expect("error summary") + "fell from ".len()..];
+    let numbers: Vec<f64> = fell
+        .split(' ')
+        .filter_map(|w| w.parse().ok())
+        .take(2)
+        .collect();
+    assert!(
+        numbers[1] < 0.8 * numbers[0],
+        "the patch should cut the error: {text}"
+    );
 }
 
 #[test]

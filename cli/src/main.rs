@@ -5,21 +5,21 @@
 
 use clap::{Parser, Subcommand, ValueEnum};
 use failpatch::backend::BackendKind;
-use failpatch::latency::LatencySummary;
-use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
 use failpatch::reb::{InitOptions, WeightDtype};
 use failpatch::shm::{routes_field, ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
+use failpatch_testkit::{write_test_policy, TestPolicyOptions, TestPolicyVariant};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
-mod bench_cli;
-use bench_cli::{bench, bench_uds_server, BenchArgs};
+mod bench;
+mod demo;
+use bench::{bench, bench_uds_server, BenchArgs};
 
 #[derive(Parser)]
 #[command(
@@ -40,11 +40,18 @@ enum Command {
     #[command(external_subcommand)]
     Trainer(Vec<OsString>),
     /// Run the main job on the embedded default (no files, no network): the generated
-    /// pi0.5-shaped test policy with a seeded REB, on every available backend.
+    /// pi0.5-shaped test policy with a planted failure (a distractor in its image), a REB
+    /// derived for it in seconds, and held-out chunks patched and unpatched side by side.
     Demo {
-        /// Number of chunks per backend.
-        #[arg(long, default_value_t = 4)]
-        chunks: usize,
+        /// Held-out scenes (each shown clean and with every distractor).
+        #[arg(long, default_value_t = 2)]
+        scenes: usize,
+        /// Scenes the REB is derived from.
+        #[arg(long, default_value_t = 32)]
+        train_scenes: usize,
+        /// Expert bottleneck width d_e.
+        #[arg(long, default_value_t = 256)]
+        expert_dim: usize,
     },
     /// Write the pi0.5-shaped test policy (contract 2) into a directory.
     ExportTestPolicy {
@@ -269,7 +276,15 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Trainer(args) => trainer(&args),
-        Command::Demo { chunks } => demo(chunks),
+        Command::Demo {
+            scenes,
+            train_scenes,
+            expert_dim,
+        } => demo::demo(&demo::DemoOptions {
+            scenes,
+            train_scenes,
+            expert_dim,
+        }),
         Command::ExportTestPolicy {
             out,
             variant,
@@ -678,88 +693,6 @@ fn synthetic_observation(policy: &Policy, seed: u64, vocab: i64) -> Observation 
         })
         .collect();
     Observation { tensors }
-}
-
-/// The embedded default: the generated pi0.5-shaped test policy (H = 50, A = 32,
-/// d = 1024, N = 10) patched by a seeded REB with the paper's shapes, on each backend.
-fn demo(chunks: usize) -> Result<(), String> {
-    let dir = std::env::temp_dir().join(format!("failpatch-demo-{}", std::process::id()));
-    let options = TestPolicyOptions::default();
-    write_test_policy(&dir, &options).map_err(|e| e.to_string())?;
-    let result = demo_in(&dir, chunks, options.vocab as i64);
-    let _ = std::fs::remove_dir_all(&dir);
-    result
-}
-
-fn demo_in(dir: &Path, chunks: usize, vocab: i64) -> Result<(), String> {
-    let reb = Reb::from_bytes(
-        &InitOptions::default()
-            .to_bytes()
-            .map_err(|e| e.to_string())?,
-    )
-    .map_err(|e| e.to_string())?;
-    let reb = Arc::new(reb);
-    let dims = reb.dims();
-    println!(
-        "failpatch {} demo: test policy (H = 50, A = 32, d = 1024, N = 10) + REB (d_e = {}, K = {}, {} expert parameters, kernel {})",
-        failpatch::VERSION,
-        dims.expert_dim,
-        dims.num_experts,
-        dims.expert_params(),
-        reb.kernel().name()
-    );
-    for backend in [BackendKind::Tract, BackendKind::Ort] {
-        let mut policy = match Policy::load(dir, backend) {
-            Ok(p) => p,
-            Err(e) if backend == BackendKind::Ort => {
-                println!("\n[{}] skipped: {e}", backend.name());
-                continue;
-            }
-            Err(e) => return Err(e.to_string()),
-        };
-        let mut patcher =
-            Patcher::new(reb.clone(), policy.manifest().horizon).map_err(|e| e.to_string())?;
-        println!(
-            "\n[{}] routes per denoising step (0 = Null), and the patch's effect on the chunk",
-            backend.name()
-        );
-        let (mut prefix, mut steps, mut patches, mut totals) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for chunk in 0..chunks {
-            let observation = synthetic_observation(&policy, chunk as u64, vocab);
-            let patched = policy
-                .infer(&observation, Noise::Seed(chunk as u64), Some(&mut patcher))
-                .map_err(|e| e.to_string())?;
-            let base = policy
-                .infer(&observation, Noise::Seed(chunk as u64), None)
-                .map_err(|e| e.to_string())?;
-            let shift = patched
-                .actions
-                .iter()
-                .zip(&base.actions)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
-            println!(
-                "  chunk {chunk}: routes {:?}  max |action patched - base| = {shift:.4}",
-                patched.routes
-            );
-            prefix.push(patched.timings.prefix);
-            steps.extend(patched.timings.steps.iter().copied());
-            patches.extend(patched.timings.patches.iter().copied());
-            totals.push(patched.timings.total);
-        }
-        for (label, samples) in [
-            ("prefix", &mut prefix),
-            ("step  ", &mut steps),
-            ("patch ", &mut patches),
-            ("chunk ", &mut totals),
-        ] {
-            if let Some(s) = LatencySummary::from_samples(samples, None) {
-                println!("  {label}: {}", s.line());
-            }
-        }
-    }
-    Ok(())
 }
 
 /// A small seeded generator for the demo's simulated hidden states.

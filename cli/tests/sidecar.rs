@@ -3,12 +3,12 @@
 //! SIGKILL on purpose. Every test uses its own service names (pid + test name).
 
 use failpatch::controller::{Controller, ControllerOptions, TickStatus};
-use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
 use failpatch::policy::Policy;
 use failpatch::reb::InitOptions;
 use failpatch::shm::wire::{PatchRequest, PatchResponse, WIRE_VERSION};
 use failpatch::shm::{ChunkSubscriber, ShmClient, ShmError};
 use failpatch::{Patcher, Reb};
+use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use iceoryx2::prelude::*;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

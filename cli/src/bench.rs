@@ -6,14 +6,14 @@ use super::{load_policy, synthetic_observation, Rng};
 use clap::ValueEnum;
 use failpatch::backend::BackendKind;
 use failpatch::controller::{Controller, ControllerOptions, TickStatus};
-use failpatch::latency::LatencySummary;
-use failpatch::latency_plot::write_histogram_svg;
-use failpatch::policy::test_policy::{write_test_policy, TestPolicyOptions};
 use failpatch::policy::{Noise, Observation, Policy, TensorData};
 #[cfg(feature = "ort")]
 use failpatch::reb::{export_reb_onnx, onnx_export, RebWeights};
 use failpatch::reb::{InitOptions, OnnxVariant};
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
+use failpatch_cli::latency::LatencySummary;
+use failpatch_cli::latency_plot::write_histogram_svg;
+use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
