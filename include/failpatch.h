@@ -562,6 +562,14 @@ enum fp_status fp_shm_client_open(const char *service,
 void fp_shm_client_free(struct fp_shm_client *client);
 
 /**
+ * Wakes the sidecar ahead of the next `fp_shm_client_patch` (a notification without a
+ * request), e.g. when the denoising step's forward pass starts, so that the sidecar's
+ * wake-up hides behind the caller's compute and it is polling when the request comes.
+ * Allocates nothing.
+ */
+enum fp_status fp_shm_client_arm(struct fp_shm_client *client);
+
+/**
  * Sends `rows` x `dim` hidden states (row-major; `dim` as opened) to the sidecar and
  * waits at most `deadline_ns` nanoseconds from the call for its answer. On success
  * writes v (`rows * A` floats, A = the sidecar's REB action width; `action_out` may be

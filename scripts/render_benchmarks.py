@@ -35,6 +35,8 @@ def table(rows, out, plot_dir):
     out.append("| row | n | p50 | p99 | p99.9 | max | p99.9 / p50 | deadline misses | plot |")
     out.append("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        if "label" not in r:
+            continue  # a note (e.g. the idle sidecar's CPU share), listed under the table
         misses = "-" if r.get("misses") is None else f"{r['misses']} (> {fmt_us(r.get('deadline_us'))})"
         plot = r.get("plot")
         link = f"[svg]({os.path.relpath(plot, plot_dir)})" if plot else "-"
@@ -160,6 +162,8 @@ def main():
                     "not_ready_ticks", "chunks", "chunk_misses", "holds", "inference_errors",
                     "worst_inference_us", "first_chunk_us"]
             out += ["", "Controller run: " + ", ".join(f"{k} = {ctl.get(k)}" for k in keys if k in ctl)]
+        for note in (r for r in rows if r.get("scenario") == sc and "label" not in r):
+            out += ["", "- " + ", ".join(f"{k} = {v}" for k, v in note.items() if k != "scenario")]
         out.append("")
     with open(out_path, "w") as f:
         f.write("\n".join(out) + "\n")

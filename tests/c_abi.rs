@@ -1158,6 +1158,12 @@ fn run_shm_program(env: &Env, exe: &Path, name: &str, sanitized: bool, limit: Du
         "{name}: {}",
         run.text()
     );
+    // A library writes nothing to its host's output unasked (iceoryx2 stays quiet).
+    assert!(
+        !run.stderr.contains("No config file was loaded"),
+        "{name}: iceoryx2 wrote to the host's stderr: {}",
+        run.text()
+    );
     // The restarted sidecar shuts down cleanly on SIGTERM.
     assert!(
         stopped.is_some_and(|s| s.success()),

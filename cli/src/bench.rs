@@ -54,6 +54,10 @@ pub(crate) struct BenchArgs {
     /// controller: policy backend, "tract", "ort" or "plugin:PATH[?config]".
     #[arg(long, default_value = "tract")]
     backend: String,
+    /// shm-roundtrip: pin the client to CPU 0 and the servers (sidecar, UDS server) to
+    /// CPU 1, as a deployment that gives the sidecar its own core would.
+    #[arg(long)]
+    pin: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -261,15 +265,7 @@ fn bench_scenarios(
         ort(results, OnnxVariant::Top1, &expert.z)?;
         ort(results, OnnxVariant::Dense, &expert.z)?;
         if wants(Scenario::ShmRoundtrip) {
-            bench_shm_roundtrip(
-                bytes,
-                reb,
-                &[&null.z, &expert.z],
-                iters,
-                warmup,
-                deadline,
-                results,
-            )?;
+            bench_shm_roundtrip(bytes, reb, &[&null.z, &expert.z], args, deadline, results)?;
         }
     }
     if wants(Scenario::Controller) {
@@ -305,6 +301,11 @@ struct KeptSamples {
 }
 
 impl Results {
+    /// Keeps a row that is not a latency summary (e.g. an idle CPU share).
+    fn note(&mut self, row: serde_json::Value) {
+        self.rows.push(row);
+    }
+
     /// Prints `label: summary  misses N` and keeps a row of `fields` (an object) with
     /// the summary in microseconds.
     fn add(
@@ -907,7 +908,7 @@ struct ChildGuard {
 impl ChildGuard {
     /// Starts `failpatch ARGS` with warnings-only logging. On Linux the child also gets
     /// SIGTERM when this process dies without dropping the guard.
-    fn spawn(args: &[&std::ffi::OsStr], stdout: bool) -> Result<Self, String> {
+    fn spawn(args: &[&std::ffi::OsStr], stdout: bool, cpu: Option<usize>) -> Result<Self, String> {
         use std::process::Stdio;
         let exe = std::env::current_exe().map_err(|e| format!("cannot find this binary: {e}"))?;
         let mut command = std::process::Command::new(exe);
@@ -926,8 +927,14 @@ impl ChildGuard {
             use std::os::unix::process::CommandExt;
             // SAFETY: prctl is async-signal-safe and touches only the child's own state.
             unsafe {
-                command.pre_exec(|| {
+                command.pre_exec(move || {
                     libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                    if let Some(cpu) = cpu {
+                        // The child and what it execs run on `cpu` only.
+                        let mut set: libc::cpu_set_t = std::mem::zeroed();
+                        libc::CPU_SET(cpu, &mut set);
+                        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+                    }
                     Ok(())
                 });
             }
@@ -1014,17 +1021,28 @@ fn bench_shm_roundtrip(
     bytes: &[u8],
     reb: &Arc<Reb>,
     inputs: &[&[f32]],
-    iters: usize,
-    warmup: usize,
+    args: &BenchArgs,
     deadline: Duration,
     results: &mut Results,
 ) -> Result<(), String> {
     use failpatch::shm::uds::UdsClient;
+    let (iters, warmup) = (args.iters, args.warmup);
+    let (client_cpu, server_cpu) = if args.pin {
+        (Some(0), Some(1))
+    } else {
+        (None, None)
+    };
+    if let Some(cpu) = client_cpu {
+        failpatch::rt::pin_to_cpu(cpu).map_err(|e| format!("--pin: {e}"))?;
+    }
     use failpatch::shm::{ShmClient, ShmError};
     use std::io::BufRead;
     const CALL_DEADLINE: Duration = Duration::from_secs(1);
     const START_LIMIT: Duration = Duration::from_secs(30);
     const BLOCK: usize = 100;
+    // The client's own compute between arm() and its request (a GPU forward pass).
+    const ARM_LEAD: Duration = Duration::from_micros(500);
+    const IDLE_MEASURE: Duration = Duration::from_secs(5);
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let dims = reb.dims();
     let (rows, d, a) = (50usize, dims.hidden_dim, dims.action_dim);
@@ -1050,6 +1068,7 @@ fn bench_shm_roundtrip(
             max_rows.as_ref(),
         ],
         false,
+        server_cpu,
     )?;
     sidecar.remove.push(reb_path.clone());
     let mut uds_server = ChildGuard::spawn(
@@ -1063,6 +1082,7 @@ fn bench_shm_roundtrip(
             max_rows.as_ref(),
         ],
         true,
+        server_cpu,
     )?;
     uds_server.remove.push(socket.clone());
     // The UDS server has bound its socket once it says so.
@@ -1095,34 +1115,48 @@ fn bench_shm_roundtrip(
     let mut staging = vec![0.0f32; rows * d];
     let mut action = [vec![0.0f32; rows * a], vec![0.0f32; rows * a]];
     let mut timeouts = 0usize;
-    let mut exchange =
-        |transport: usize, i: usize, timeouts: &mut usize| -> Result<Option<Exchange>, String> {
-            staging.copy_from_slice(inputs[i % inputs.len()]);
-            let start = Instant::now();
-            let (route, compute) = if transport == 0 {
-                match shm.patch(&staging, rows, CALL_DEADLINE, &mut action[0], None) {
-                    Ok(p) => (p.route, Duration::from_nanos(p.compute_ns.into())),
-                    Err(ShmError::Timeout(_)) => {
-                        *timeouts += 1;
-                        return Ok(None);
-                    }
-                    Err(e) => return Err(format!("shm round trip: {e}")),
+    // `gap`: (idle time before the request, whether to arm() ARM_LEAD before it).
+    let mut exchange = |transport: usize,
+                        i: usize,
+                        timeouts: &mut usize,
+                        gap: Option<(Duration, bool)>|
+     -> Result<Option<Exchange>, String> {
+        staging.copy_from_slice(inputs[i % inputs.len()]);
+        if let Some((gap, arm)) = gap {
+            std::thread::sleep(gap.saturating_sub(ARM_LEAD));
+            if arm {
+                shm.arm().map_err(|e| format!("arm: {e}"))?;
+            }
+            let lead_end = Instant::now() + ARM_LEAD.min(gap);
+            while Instant::now() < lead_end {
+                std::hint::spin_loop();
+            }
+        }
+        let start = Instant::now();
+        let (route, compute) = if transport == 0 {
+            match shm.patch(&staging, rows, CALL_DEADLINE, &mut action[0], None) {
+                Ok(p) => (p.route, Duration::from_nanos(p.compute_ns.into())),
+                Err(ShmError::Timeout(_)) => {
+                    *timeouts += 1;
+                    return Ok(None);
                 }
-            } else {
-                let p = uds
-                    .patch(&staging, rows, &mut action[1])
-                    .map_err(|e| format!("UDS round trip: {e}"))?;
-                (p.route, p.compute())
-            };
-            Ok(Some(Exchange {
-                round_trip: start.elapsed(),
-                compute,
-                route,
-            }))
+                Err(e) => return Err(format!("shm round trip: {e}")),
+            }
+        } else {
+            let p = uds
+                .patch(&staging, rows, &mut action[1])
+                .map_err(|e| format!("UDS round trip: {e}"))?;
+            (p.route, p.compute())
         };
+        Ok(Some(Exchange {
+            round_trip: start.elapsed(),
+            compute,
+            route,
+        }))
+    };
     for transport in 0..2 {
         for i in 0..warmup {
-            exchange(transport, i, &mut timeouts)?;
+            exchange(transport, i, &mut timeouts, None)?;
         }
     }
     timeouts = 0;
@@ -1132,18 +1166,116 @@ fn bench_shm_roundtrip(
         let n = BLOCK.min(iters - done);
         for (transport, calls) in calls.iter_mut().enumerate() {
             for i in done..done + n {
-                if let Some(e) = exchange(transport, i, &mut timeouts)? {
+                if let Some(e) = exchange(transport, i, &mut timeouts, None)? {
                     calls.push(e);
                 }
             }
         }
         done += n;
     }
+    // The real pattern: one request per denoising step, separated by the GPU's work.
+    // Gaps of 1 ms and 20 ms, the socket and shm as they are, and shm with arm() called
+    // ARM_LEAD before the request (when the step's forward pass would start).
+    let gap_calls = (iters / 10).clamp(20, 200);
+    for gap in [Duration::from_millis(1), Duration::from_millis(20)] {
+        for (mode, transport, arm) in [("shm", 0, false), ("shm+arm", 0, true), ("uds", 1, false)] {
+            let mut transport_only = Vec::with_capacity(gap_calls);
+            for i in 0..gap_calls {
+                if let Some(e) = exchange(transport, i, &mut timeouts, Some((gap, arm)))? {
+                    transport_only.push(e.round_trip.saturating_sub(e.compute));
+                }
+            }
+            let fields = serde_json::json!({
+                "scenario": "shm-roundtrip",
+                "engine": if transport == 0 { "iceoryx2" } else { "uds" },
+                "transport": mode,
+                "metric": "transport",
+                "gap_us": gap.as_micros() as u64,
+                "arm": arm,
+                "arm_lead_us": ARM_LEAD.as_micros() as u64,
+            });
+            let label = format!(
+                "shm-roundtrip {mode:<7} gap {:>2} ms transport",
+                gap.as_millis()
+            );
+            results.add(&label, fields, &mut transport_only, None);
+        }
+    }
     // Both servers computed v from the same REB and the same last input.
     if iters > 0 && timeouts == 0 && action[0] != action[1] {
         return Err("shm-roundtrip: the sidecar and the UDS server returned different v".into());
     }
+    // Deadline accuracy: the sidecar is stopped (SIGSTOP), so every call must time out,
+    // return within its deadline and leave its outputs untouched.
+    // SAFETY: kill(2) on our own child's pid (not yet reaped).
+    unsafe { libc::kill(sidecar.child.id() as libc::pid_t, libc::SIGSTOP) };
+    let sentinel = -12345.0f32;
+    for (budget, calls) in [(200u64, 200usize), (1_000, 100), (4_000, 50)] {
+        let budget = Duration::from_micros(budget);
+        let mut overshoot = Vec::with_capacity(calls);
+        let mut touched = 0usize;
+        for i in 0..calls {
+            staging.copy_from_slice(inputs[i % inputs.len()]);
+            action[0].fill(sentinel);
+            let start = Instant::now();
+            let r = shm.patch(&staging, rows, budget, &mut action[0], None);
+            overshoot.push(start.elapsed().saturating_sub(budget));
+            if !matches!(r, Err(ShmError::Timeout(_))) {
+                return Err(format!("shm-roundtrip: a stopped sidecar answered: {r:?}"));
+            }
+            touched += action[0].iter().filter(|&&x| x != sentinel).count().min(1);
+        }
+        let fields = serde_json::json!({
+            "scenario": "shm-roundtrip",
+            "engine": "iceoryx2",
+            "metric": "deadline_overshoot",
+            "call_deadline_us": budget.as_micros() as u64,
+            "outputs_touched": touched,
+        });
+        let label = format!("shm-deadline {:>4} us overshoot", budget.as_micros());
+        results.add(&label, fields, &mut overshoot, None);
+        if touched > 0 {
+            return Err(format!(
+                "shm-roundtrip: {touched} timed-out calls wrote their outputs"
+            ));
+        }
+    }
+    // SAFETY: as above.
+    unsafe { libc::kill(sidecar.child.id() as libc::pid_t, libc::SIGCONT) };
     drop((shm, uds));
+    // An idle sidecar must not burn its core: its CPU time over IDLE_MEASURE, from 1 s
+    // after the last request.
+    let cpu = |pid: u32| -> Option<Duration> {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        let ticks: u64 =
+            fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+        // SAFETY: sysconf has no preconditions.
+        let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+        Some(Duration::from_micros(ticks * 1_000_000 / hz))
+    };
+    let pid = sidecar.child.id();
+    if iters < 500 {
+        println!("shm-roundtrip: idle CPU not measured (it takes 6 s; needs --iters >= 500)");
+    } else if let Some(before) = {
+        std::thread::sleep(Duration::from_secs(1));
+        cpu(pid)
+    } {
+        std::thread::sleep(IDLE_MEASURE);
+        if let Some(after) = cpu(pid) {
+            let percent = 100.0 * (after - before).as_secs_f64() / IDLE_MEASURE.as_secs_f64();
+            println!(
+                "shm-roundtrip: idle sidecar used {percent:.2} % of a core over {} s (1 s after its last request)",
+                IDLE_MEASURE.as_secs()
+            );
+            results.note(serde_json::json!({
+                "scenario": "shm-roundtrip",
+                "metric": "idle_cpu_percent",
+                "value": percent,
+                "window_s": IDLE_MEASURE.as_secs(),
+            }));
+        }
+    }
     let mut routes = [[0u64; failpatch::reb::MAX_ROUTES]; 2];
     for (counts, calls) in routes.iter_mut().zip(&calls) {
         for c in calls {

@@ -122,6 +122,22 @@ enum Command {
         /// Expert arithmetic: f32, or bf16 (AMX-BF16 / AVX512-BF16 where available).
         #[arg(long, default_value = "f32")]
         precision: Precision,
+        /// Most microseconds to poll for the next request after an answer (adaptive
+        /// window; 0 = always sleep on the event).
+        #[arg(long, default_value_t = 200)]
+        poll_us: u64,
+        /// Milliseconds a client's arm() keeps the sidecar polling for its request.
+        #[arg(long, default_value_t = 20)]
+        arm_window_ms: u64,
+        /// Pin the serving thread to this CPU.
+        #[arg(long)]
+        cpu: Option<usize>,
+        /// Serve under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE).
+        #[arg(long)]
+        rt_priority: Option<i32>,
+        /// Lock all memory in RAM (mlockall; needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK).
+        #[arg(long)]
+        lock_memory: bool,
     },
     /// Write a valid random REB.
     InitReb {
@@ -298,7 +314,27 @@ fn main() -> ExitCode {
             service,
             max_rows,
             precision,
-        } => sidecar(&reb, &service, max_rows, precision),
+            poll_us,
+            arm_window_ms,
+            cpu,
+            rt_priority,
+            lock_memory,
+        } => sidecar(
+            &reb,
+            Placement {
+                cpu,
+                rt_priority,
+                lock_memory,
+            },
+            SidecarOptions {
+                service,
+                max_rows,
+                handle_signals: true,
+                precision,
+                poll_max: Duration::from_micros(poll_us),
+                arm_window: Duration::from_millis(arm_window_ms),
+            },
+        ),
         Command::Bench(args) => bench(&args),
         Command::BenchUdsServer {
             reb,
@@ -348,26 +384,38 @@ fn main() -> ExitCode {
     }
 }
 
+/// Where and how the sidecar's serving thread runs (`failpatch::rt`).
+struct Placement {
+    cpu: Option<usize>,
+    rt_priority: Option<i32>,
+    lock_memory: bool,
+}
+
+impl Placement {
+    /// Applies to the calling thread; the first refusal is the error.
+    fn apply(&self) -> Result<(), String> {
+        if let Some(cpu) = self.cpu {
+            failpatch::rt::pin_to_cpu(cpu).map_err(|e| e.to_string())?;
+        }
+        if self.lock_memory {
+            failpatch::rt::lock_memory().map_err(|e| e.to_string())?;
+            failpatch::rt::prefault_stack(256 * 1024);
+        }
+        if let Some(priority) = self.rt_priority {
+            failpatch::rt::set_fifo_priority(priority).map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+}
+
 /// `failpatch sidecar`: serves patches until SIGINT/SIGTERM.
-fn sidecar(
-    reb_path: &Path,
-    service: &str,
-    max_rows: usize,
-    precision: Precision,
-) -> Result<(), String> {
+fn sidecar(reb_path: &Path, placement: Placement, options: SidecarOptions) -> Result<(), String> {
     init_logging();
+    placement.apply()?;
     let reb = Arc::new(Reb::load(reb_path).map_err(|e| format!("{}: {e}", reb_path.display()))?);
     let dims = reb.dims();
-    let mut sidecar = Sidecar::new(
-        reb,
-        SidecarOptions {
-            service: service.to_string(),
-            max_rows,
-            handle_signals: true,
-            precision,
-        },
-    )
-    .map_err(|e| e.to_string())?;
+    let (max_rows, precision) = (options.max_rows, options.precision);
+    let mut sidecar = Sidecar::new(reb, options).map_err(|e| e.to_string())?;
     let [patch, request_ready, response_ready] = sidecar.service_names();
     tracing::info!(
         reb = %reb_path.display(),

@@ -388,4 +388,21 @@ fn bench_shm_roundtrip_writes_json_with_both_transports() {
             }
         }
     }
+    // The idle-gap rows (with and without arm) and the deadline accuracy against a
+    // stopped sidecar: every call timed out and none wrote its outputs.
+    for (mode, gap) in [("shm", 1000), ("shm+arm", 20000), ("uds", 20000)] {
+        assert!(
+            rows.iter()
+                .any(|r| r["transport"] == mode && r["gap_us"] == gap && r["n"].as_u64() > Some(0)),
+            "{mode} at a {gap} us gap in {doc}"
+        );
+    }
+    for deadline in [200, 1000, 4000] {
+        let row = rows
+            .iter()
+            .find(|r| r["metric"] == "deadline_overshoot" && r["call_deadline_us"] == deadline)
+            .unwrap_or_else(|| panic!("deadline {deadline} us in {doc}"));
+        assert_eq!(row["outputs_touched"], 0, "{row}");
+        assert!(row["n"].as_u64() > Some(0), "{row}");
+    }
 }

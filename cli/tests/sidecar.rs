@@ -287,6 +287,29 @@ fn a_killed_sidecar_times_out_and_a_restarted_one_serves_the_same_client() {
     let z = hidden(ROWS, 1);
     let (served_v, _) = patch_until_served(&mut client, &z, ROWS);
 
+    // arm() wakes the sidecar ahead of a request; an arm that no request follows leaves it
+    // serving as before.
+    client.arm().unwrap();
+    assert_eq!(patch_until_served(&mut client, &z, ROWS).0, served_v);
+    client.arm().unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(patch_until_served(&mut client, &z, ROWS).0, served_v);
+
+    // A stopped sidecar (SIGSTOP): short deadlines time out, outputs untouched, more
+    // requests than iceoryx2 buffers per client; resumed, it skips the abandoned ones and
+    // serves the next request.
+    sidecar.signal(libc::SIGSTOP);
+    let mut v = vec![f32::NAN; ROWS * A];
+    for _ in 0..12 {
+        let err = client
+            .patch(&z, ROWS, Duration::from_micros(500), &mut v, None)
+            .unwrap_err();
+        assert!(matches!(err, ShmError::Timeout(_)), "{err}");
+        assert!(v.iter().all(|x| x.is_nan()), "outputs untouched on a miss");
+    }
+    sidecar.signal(libc::SIGCONT);
+    assert_eq!(patch_until_served(&mut client, &z, ROWS).0, served_v);
+
     sidecar.0.kill().unwrap();
     sidecar.wait();
     let mut v = vec![f32::NAN; ROWS * A];

@@ -67,6 +67,13 @@ WIRE_VERSION = 1
 FLAG_RETURN_HIDDEN = 1
 MAX_ROUTES = 16
 DEFAULT_PATCH_SERVICE = "failpatch/patch"
+# Waiting (see ShmClient._await_response): poll at least SPIN_FLOOR_S and at most
+# SPIN_CAP_S before sleeping; a sleep ends SLEEP_GUARD_S before the deadline; sleeps shorter
+# than MIN_SLEEP_S are polled instead. The same values as the Rust client (runtime/src/shm).
+SPIN_FLOOR_S = 150e-6
+SPIN_CAP_S = 3e-3
+SLEEP_GUARD_S = 10e-3
+MIN_SLEEP_S = 500e-6
 DEFAULT_ACTIONS_SERVICE = "failpatch/actions"
 REQUEST_READY_SUFFIX = "/request-ready"
 RESPONSE_READY_SUFFIX = "/response-ready"
@@ -289,6 +296,7 @@ class FailPatchClient:
         self.last_response: Optional[PatchResponse] = None  # header of the last answer
         self.misses = 0  # requests that returned None (deadline passed or no sidecar)
         self.stale_discarded = 0  # responses whose seq did not match (dropped)
+        self._last_round_trip = SPIN_FLOOR_S
         self.node = _new_node(node_name or f"failpatch-py-client-{os.getpid()}")
         try:
             self._service = (
@@ -463,12 +471,19 @@ class FailPatchClient:
             pass
 
     def _await_response(self, pending, seq: int, t_end: float):
+        # The deadline is kept by polling time.monotonic(): the listener's timed wait is a
+        # socket timeout that the kernel rounds to its tick (asked for 100 us it waits
+        # ~7 ms on a HZ=250 kernel), so a sleep is only asked to end SLEEP_GUARD_S before
+        # the deadline and the rest is polled. Poll first for ~1.5x the last round trip.
+        start = time.monotonic()
+        spin_until = start + min(max(1.5 * self._last_round_trip, SPIN_FLOOR_S), SPIN_CAP_S)
         while True:
             resp = pending.receive()
             if resp is not None:
                 out = self._take(resp, seq)
                 if out is not None:
                     self.last_response = out[0]
+                    self._last_round_trip = time.monotonic() - start
                     return out
                 continue  # stale: look again at once
             if not pending.is_connected:
@@ -482,15 +497,31 @@ class FailPatchClient:
                         return out
                 self.misses += 1
                 return None
-            left = t_end - time.monotonic()
+            now = time.monotonic()
+            left = t_end - now
             if left <= 0:
                 self.misses += 1
                 return None
+            if now < spin_until or left <= SLEEP_GUARD_S + MIN_SLEEP_S:
+                continue  # poll
+            # Drop old wake-ups, look again, then sleep at most until the guard.
+            self._drain_events()
+            if pending.has_response:
+                continue
             try:
-                self._listener.timed_wait(_duration(left))
+                self._listener.timed_wait(_duration(left - SLEEP_GUARD_S))
             except iox2.ListenerWaitError:
                 # interrupted (signal): fall back to a short sleep, keep the deadline
-                time.sleep(min(left, 1e-4))
+                time.sleep(min(left - SLEEP_GUARD_S, 1e-4))
+
+    def arm(self) -> None:
+        """Wakes the sidecar ahead of the next request (a notification without a request),
+        e.g. when the step's forward pass starts: its wake-up then hides behind the GPU's
+        work, and it is polling when the request comes."""
+        try:
+            self._notifier.notify()
+        except iox2.NotifierNotifyError:
+            pass  # a dead listener: the sidecar is gone; the next request's deadline handles it
 
     def _take(self, resp, seq: int):
         """Copies header and payload out of `resp` and releases it; None when stale."""

@@ -280,6 +280,19 @@ def run_reb(tag, d, d_e, K, A, timing=False):
     assert sc.alive()
     print(f"[{tag}] malformed requests rejected with statuses {[c[3] for c in cases]}; still serving")
 
+    # ---- arm(): wakes the sidecar ahead of the request; the answer is the same. A stopped
+    # sidecar (SIGSTOP) misses short deadlines with None and, resumed, serves again.
+    client.arm()
+    armed = client.patch(z, SLOW)
+    assert armed is not None and np.array_equal(armed[0], good[0]), f"{tag}: arm() changed the answer"
+    sc.proc.send_signal(signal.SIGSTOP)
+    for _ in range(12):
+        assert client.patch(z, 0.001) is None, "a stopped sidecar cannot answer"
+    sc.proc.send_signal(signal.SIGCONT)
+    res = wait_served(client, z, sc)
+    close(res[0], good[0], f"{tag} v after SIGCONT")
+    print(f"[{tag}] arm() then patch: same answer; stopped sidecar: None at 1 ms deadlines, served after SIGCONT")
+
     if timing:
         measure_rtt(client, z, tag)
 

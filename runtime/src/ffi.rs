@@ -907,6 +907,7 @@ pub unsafe extern "C" fn fp_controller_new(
 ) -> fp_status {
     ffi!({
         let out = need_mut!(out, "out");
+        quiet_iceoryx2_by_default();
         let dir = match c_str(policy_dir, "policy_dir") {
             Ok(d) => d,
             Err(s) => return s,
@@ -1068,6 +1069,17 @@ fn shm_fail(e: &ShmError) -> fp_status {
     }
 }
 
+/// iceoryx2 logs to stderr by default (e.g. a warning that no config file was loaded, in
+/// every process): a library must not write to its host's output unasked. Before the first
+/// iceoryx2 port of a C host, its log level becomes `IOX2_LOG_LEVEL` when set, else fatal
+/// errors only.
+fn quiet_iceoryx2_by_default() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Fatal)
+    });
+}
+
 /// Opens the patch service `service` of a running `failpatch sidecar` (contract 3, e.g.
 /// "failpatch/patch") for requests of up to `max_rows` rows of `dim` values (`dim` must
 /// be the sidecar's REB hidden width). `FP_STATUS_UNAVAILABLE` when no sidecar has
@@ -1086,6 +1098,7 @@ pub unsafe extern "C" fn fp_shm_client_open(
             Ok(s) => s,
             Err(s) => return s,
         };
+        quiet_iceoryx2_by_default();
         match ShmClient::open(service, max_rows, dim) {
             Ok(client) => {
                 *out = Box::into_raw(Box::new(fp_shm_client { client, max_rows }));
@@ -1102,6 +1115,21 @@ pub unsafe extern "C" fn fp_shm_client_free(client: *mut fp_shm_client) {
     if !client.is_null() {
         let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(client) })));
     }
+}
+
+/// Wakes the sidecar ahead of the next `fp_shm_client_patch` (a notification without a
+/// request), e.g. when the denoising step's forward pass starts, so that the sidecar's
+/// wake-up hides behind the caller's compute and it is polling when the request comes.
+/// Allocates nothing.
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_client_arm(client: *mut fp_shm_client) -> fp_status {
+    ffi!({
+        let c = need_mut!(client, "client");
+        match c.client.arm() {
+            Ok(()) => fp_status::FP_STATUS_OK,
+            Err(e) => shm_fail(&e),
+        }
+    })
 }
 
 /// Sends `rows` x `dim` hidden states (row-major; `dim` as opened) to the sidecar and
@@ -1213,6 +1241,7 @@ pub unsafe extern "C" fn fp_shm_chunk_subscriber_open(
             Ok(s) => s,
             Err(s) => return s,
         };
+        quiet_iceoryx2_by_default();
         match ChunkSubscriber::open(service) {
             Ok(subscriber) => {
                 *out = Box::into_raw(Box::new(fp_shm_chunk_subscriber { subscriber }));

@@ -13,6 +13,7 @@ pub mod kernels;
 pub mod onnx_proto;
 pub mod policy;
 pub mod reb;
+pub mod rt;
 pub mod shm;
 pub mod tensor_file;
 

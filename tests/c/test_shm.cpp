@@ -328,6 +328,14 @@ void test_patch(const std::string &reb, const std::string &service, const std::s
                                    v.action.size(), nullptr, 0, nullptr),
                FP_STATUS_OK);
   CHECK(v.action == first.action, "v without Z' differs");
+  // Armed ahead of the request (as when the step's forward pass starts): served the same.
+  CHECK_STATUS(fp_shm_client_arm(nullptr), FP_STATUS_NULL_POINTER);
+  CHECK_STATUS(fp_shm_client_arm(c), FP_STATUS_OK);
+  Outputs armed;
+  CHECK_STATUS(fp_shm_client_patch(c, hidden.data(), ROWS, D, 2000 * kMs, armed.action.data(),
+                                   armed.action.size(), nullptr, 0, nullptr),
+               FP_STATUS_OK);
+  CHECK(armed.action == first.action, "v after arm differs");
   CHECK(std::memcmp(v.hidden.data(), Outputs().hidden.data(), v.hidden.size() * 4) == 0,
         "hidden_out NULL, yet Z' written");
   // Fewer rows than max_rows: the first rows of the answer are the same rows' patch only

@@ -1,10 +1,14 @@
 //! A patch-service client with a deadline (contract 3), behind `fp_shm_client_*`.
 //!
 //! One request at a time: Z is written into a loaned request, the client notifies
-//! `<service>/request-ready`, then sleeps on `<service>/response-ready` until its response
-//! arrives or the deadline passes. On a miss nothing is written and the caller keeps its
+//! `<service>/request-ready`, then polls its pending response for about as long as the
+//! last answer took (the route rarely changes from one step to the next), and after that
+//! sleeps on `<service>/response-ready`, never past [`wait::SLEEP_GUARD`] before the
+//! deadline, which is kept by polling CLOCK_MONOTONIC ([`super::wait`]): a call returns
+//! within a poll of its deadline. On a miss nothing is written and the caller keeps its
 //! own unpatched `action_out_proj` result. A sidecar that dies and comes back is picked up
-//! again on the next request (iceoryx2 connects ports on every send).
+//! again on the next request (iceoryx2 connects ports on every send). [`ShmClient::arm`]
+//! wakes the sidecar ahead of a request.
 
 use std::time::{Duration, Instant};
 
@@ -15,7 +19,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 
 use super::wire::{PatchRequest, PatchResponse, FLAG_RETURN_HIDDEN, WIRE_VERSION};
-use super::{ipc_error, ShmError};
+use super::{ipc_error, wait, ShmError};
 use crate::reb::MAX_ROUTES;
 
 /// What the sidecar reported for one answered request.
@@ -35,11 +39,12 @@ pub struct ShmPatch {
     pub compute_ns: u32,
 }
 
-/// How long `patch` polls its pending response before sleeping on response-ready
-/// (contract 3 allows a client to spin). Measured on a quiet machine: the Null-route
-/// transport p50 went from 110 to 82 us, because waking a sleeping client costs more than
-/// the Null-route patch takes; expert routes (~1.7 ms) still sleep.
-const SPIN: Duration = Duration::from_micros(150);
+/// The least and the most `patch` polls its pending response before it may sleep on
+/// response-ready (contract 3 allows a client to spin): 1.5x the last answer's round trip
+/// within these bounds. Waking a sleeping client costs 20-60 us, more than a Null-route
+/// answer takes; an expert route takes 0.5-1.7 ms.
+const SPIN_FLOOR: Duration = Duration::from_micros(150);
+const SPIN_CAP: Duration = Duration::from_millis(3);
 
 type PatchClient = Client<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
 
@@ -53,6 +58,8 @@ pub struct ShmClient {
     max_rows: usize,
     dim: usize,
     seq: u64,
+    /// Round trip of the last answered request.
+    last_round_trip: Duration,
     _node: Node<ipc::Service>,
 }
 
@@ -109,6 +116,7 @@ impl ShmClient {
             max_rows,
             dim,
             seq: 0,
+            last_round_trip: SPIN_FLOOR,
             _node: node,
         })
     }
@@ -116,6 +124,17 @@ impl ShmClient {
     /// The width of each request row.
     pub fn dim(&self) -> usize {
         self.dim
+    }
+
+    /// Wakes the sidecar ahead of the next request (notifies request-ready without
+    /// sending), e.g. when the denoising step's forward pass starts: its wake-up then
+    /// hides behind the caller's own compute, and it polls for the request that follows
+    /// (`SidecarOptions::arm_window`). Cheap: one notification, no allocation.
+    pub fn arm(&mut self) -> Result<(), ShmError> {
+        self.request_ready
+            .notify()
+            .map(|_| ())
+            .map_err(|e| ipc_error("notify request-ready", &self.service, e))
     }
 
     /// Sends `rows` x `dim` hidden states and waits up to `deadline` for the answer.
@@ -182,33 +201,39 @@ impl ShmClient {
             return Err(ipc_error("notify request-ready", &self.service, e));
         }
         let deadline_at = start + deadline;
-        loop {
-            let response = pending
-                .receive()
-                .map_err(|e| ipc_error("receive a response", &self.service, e))?;
-            if let Some(response) = response {
-                let h = *response.user_header();
-                return read_response(
-                    &h,
-                    response.payload(),
-                    seq,
-                    rows,
-                    self.dim,
-                    action_out,
-                    hidden_out,
-                );
-            }
-            let now = Instant::now();
-            if now >= deadline_at {
-                return Err(ShmError::Timeout(deadline));
-            }
-            if now - start < SPIN {
-                std::hint::spin_loop();
-                continue;
-            }
-            // Woken by any answer of the sidecar; a spurious wake just loops.
-            let _ = self.response_ready.timed_wait(|_| {}, deadline_at - now);
-        }
+        let spin_until = start + (self.last_round_trip * 3 / 2).clamp(SPIN_FLOOR, SPIN_CAP);
+        let (listener, service) = (&self.response_ready, &self.service);
+        let answer = wait::wait_until(
+            deadline_at,
+            spin_until,
+            || {
+                pending
+                    .receive()
+                    .map_err(|e| ipc_error("receive a response", service, e))
+            },
+            |max| {
+                // Drop the wake-ups of answers already seen, then look again, so that a
+                // response whose wake-up was just dropped is not slept through.
+                let _ = listener.try_wait(|_| {});
+                if !pending.has_response() {
+                    let _ = listener.timed_wait(|_| {}, max);
+                }
+            },
+        )?;
+        let Some(response) = answer else {
+            return Err(ShmError::Timeout(deadline));
+        };
+        self.last_round_trip = start.elapsed();
+        let h = *response.user_header();
+        read_response(
+            &h,
+            response.payload(),
+            seq,
+            rows,
+            self.dim,
+            action_out,
+            hidden_out,
+        )
     }
 }
 

@@ -6,6 +6,8 @@
 //! - [`client`]: a Rust client with a deadline (behind `fp_shm_client_*`).
 //! - [`chunks`]: publish-subscribe of finished action chunks (`failpatch/actions`).
 //! - [`uds`]: the same patch exchange over a Unix domain socket, for benchmarks.
+//! - [`wait`]: deadline-exact waiting (polling CLOCK_MONOTONIC, guarded sleeps) and the
+//!   sidecar's adaptive poll window.
 //!
 //! iceoryx2 keeps its resources per user in `/dev/shm` and `/tmp/iceoryx2`. Every node this
 //! module creates first removes the resources of dead nodes, so a process killed with
@@ -15,6 +17,7 @@ pub mod chunks;
 pub mod client;
 pub mod sidecar;
 pub mod uds;
+pub mod wait;
 pub mod wire;
 
 use iceoryx2::prelude::*;

@@ -4,8 +4,14 @@
 //! Requests are read in place from shared memory and responses are written straight into
 //! loaned shared memory: the only copies are the ones the patch itself makes. Sizes are
 //! static (`initial_max_slice_len` is `max_rows * (d + A)` for responses), so serving never
-//! reallocates. The server sleeps on the `<service>/request-ready` event (woken by clients)
-//! and notifies `<service>/response-ready` after every answer.
+//! reallocates. The server notifies `<service>/response-ready` after every answer.
+//!
+//! Waiting ([`Sidecar::run`]): after each answer the server polls for the next request
+//! for an adaptive window ([`PollWindow`], at most `SidecarOptions::poll_max`); only then
+//! does it drain the `<service>/request-ready` wake-ups (never while polling, so a
+//! client's notify stays one cheap syscall), look once more, and sleep on the event. A
+//! wake-up without a request is a client's `arm()`: the server then polls for up to
+//! `SidecarOptions::arm_window` for the request that follows.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -15,6 +21,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 
+use super::wait::{self, PollWindow};
 use super::wire::{
     validate_request, PatchRequest, PatchResponse, FLAG_RETURN_HIDDEN, REQUEST_READY_SUFFIX,
     RESPONSE_READY_SUFFIX, WIRE_VERSION,
@@ -30,6 +37,13 @@ const WAKE_INTERVAL: Duration = Duration::from_millis(100);
 /// back-to-back cannot keep the server from noticing SIGINT/SIGTERM.
 const MAX_BATCH: usize = 64;
 
+/// Default `SidecarOptions::poll_max`: Linux haltpoll's default, and more than the gap
+/// between back-to-back requests of one client.
+pub const DEFAULT_POLL_MAX: Duration = Duration::from_micros(200);
+
+/// Default `SidecarOptions::arm_window`: one pi0.5 action-expert step on a GPU, with room.
+pub const DEFAULT_ARM_WINDOW: Duration = Duration::from_millis(20);
+
 /// Settings of a [`Sidecar`].
 #[derive(Clone, Debug)]
 pub struct SidecarOptions {
@@ -43,6 +57,11 @@ pub struct SidecarOptions {
     pub handle_signals: bool,
     /// Arithmetic of the expert GEMMs (f32 by default; bf16 is opt-in).
     pub precision: crate::reb::Precision,
+    /// Upper bound of the adaptive poll window after an answer (`Duration::ZERO`: always
+    /// sleep on the event).
+    pub poll_max: Duration,
+    /// How long a wake-up without a request (a client's `arm()`) keeps the server polling.
+    pub arm_window: Duration,
 }
 
 impl Default for SidecarOptions {
@@ -52,6 +71,8 @@ impl Default for SidecarOptions {
             max_rows: 50,
             handle_signals: false,
             precision: crate::reb::Precision::F32,
+            poll_max: DEFAULT_POLL_MAX,
+            arm_window: DEFAULT_ARM_WINDOW,
         }
     }
 }
@@ -178,16 +199,13 @@ impl Sidecar {
         self.stats
     }
 
-    /// Serves until SIGINT or SIGTERM (with `handle_signals`), sleeping on the
-    /// request-ready event in between.
+    /// Serves until SIGINT or SIGTERM (with `handle_signals`): answers, polls for the next
+    /// request within the adaptive window, then sleeps on the request-ready event (see the
+    /// module documentation).
     pub fn run(&mut self) -> Result<SidecarStats, ShmError> {
-        let mut backlog = false;
+        let mut window = PollWindow::new(self.options.poll_max);
         loop {
-            if !backlog {
-                self.wait_for_requests(WAKE_INTERVAL);
-            }
-            // A full batch may leave requests whose wake-ups were already consumed.
-            backlog = self.serve_pending()? == MAX_BATCH;
+            self.poll_and_serve(window.current())?;
             if self.node.wait(Duration::ZERO).is_err() {
                 tracing::info!(
                     served = self.stats.served,
@@ -198,15 +216,58 @@ impl Sidecar {
                 );
                 return Ok(self.stats);
             }
+            // Drop the wake-ups of requests already answered, then look once more: a
+            // request whose wake-up was just dropped must not wait for the next one.
+            let _ = self.request_ready.try_wait(|_| {});
+            if self.serve_pending()? > 0 {
+                continue;
+            }
+            let slept_at = Instant::now();
+            let woken = self.wait_for_requests(WAKE_INTERVAL);
+            let pending = self.server.has_requests().unwrap_or(true);
+            window.after_sleep(slept_at.elapsed(), woken && pending);
+            if woken && !pending {
+                // A client armed us: its request follows within the arm window.
+                self.poll_for_request(self.options.arm_window)?;
+            }
         }
     }
 
-    /// Sleeps until a client notifies request-ready or `timeout` passes.
-    pub fn wait_for_requests(&self, timeout: Duration) {
+    /// Answers requests until none has arrived for `window` (a full batch returns early,
+    /// so the caller checks for termination).
+    fn poll_and_serve(&mut self, window: Duration) -> Result<(), ShmError> {
+        let mut idle_since = Instant::now();
+        loop {
+            match self.serve_pending()? {
+                MAX_BATCH => return Ok(()),
+                0 if idle_since.elapsed() >= window => return Ok(()),
+                0 => wait::poll_pause(),
+                _ => idle_since = Instant::now(),
+            }
+        }
+    }
+
+    /// Polls for up to `limit` until a request arrives, and answers it.
+    fn poll_for_request(&mut self, limit: Duration) -> Result<(), ShmError> {
+        let until = Instant::now() + limit;
+        while Instant::now() < until {
+            if self.serve_pending()? > 0 {
+                return Ok(());
+            }
+            wait::poll_pause();
+        }
+        Ok(())
+    }
+
+    /// Sleeps until a client notifies request-ready or `timeout` passes; true when a
+    /// notification arrived.
+    pub fn wait_for_requests(&self, timeout: Duration) -> bool {
+        let mut woken = false;
         // An interrupted wait is not an error: the caller checks for termination next.
-        if let Err(e) = self.request_ready.timed_wait(|_| {}, timeout) {
+        if let Err(e) = self.request_ready.timed_wait(|_| woken = true, timeout) {
             tracing::debug!("request-ready wait ended early: {e:?}");
         }
+        woken
     }
 
     /// Answers the requests waiting in the server's queue (at most 64 per call, so the
