@@ -15,7 +15,7 @@ if [[ ! -x .venv/bin/python ]]; then
 fi
 cargo build --release --locked -p failpatch-cli --bin failpatch
 rm -rf "$out" && mkdir -p "$out/plots"
-bin=target/release/failpatch
+bin="${CARGO_TARGET_DIR:-target}/release/failpatch"
 run_all="failpatch bench --scenario all --iters $iters --json $out/all.json --plots $out/plots/all"
 run_ctl="failpatch bench --scenario controller --ticks $ticks --json $out/controller.json --plots $out/plots/controller"
 $bin ${run_all#failpatch }

@@ -17,7 +17,10 @@ command -v valgrind >/dev/null || need_apt+=(valgrind)
 ls /usr/lib/llvm-*/lib/libclang.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1 || need_apt+=(libclang-dev)
 if ((${#need_apt[@]})); then
   if command -v apt-get >/dev/null; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
+    # Each step on its own: under `set -e` a failure inside an `&&` list does not stop
+    # the script, and a failed update must not go on as if the packages were there.
+    apt-get update -qq || { echo "apt-get update failed; needed: ${need_apt[*]}" >&2; exit 1; }
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
   else
     echo "missing: ${need_apt[*]} (install them with your package manager)" >&2
     exit 1
@@ -25,13 +28,18 @@ if ((${#need_apt[@]})); then
 fi
 
 # The Python venv of the independent reference (numpy) and the ONNX Runtime peer.
+# Rebuilt when the requirements changed or the venv no longer imports them.
 req=tests/reference/requirements.txt
-if [[ ! -x .venv/bin/python ]] || ! cmp -s "$req" .venv/.requirements 2>/dev/null; then
+if [[ ! -x .venv/bin/python ]] || ! cmp -s "$req" .venv/.requirements 2>/dev/null ||
+  ! .venv/bin/python -c 'import numpy, onnxruntime, iceoryx2' 2>/dev/null; then
+  rm -rf .venv
   python3 -m venv .venv
   .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
   cp "$req" .venv/.requirements
 fi
 
+# The Python checks are asserts: never let -O (PYTHONOPTIMIZE) strip them.
+unset PYTHONOPTIMIZE
 rustup component add rustfmt clippy >/dev/null 2>&1 || true
 # One profile (`ci`: release code with our crates' debug assertions and overflow checks)
 # and one feature set (workspace-hack/) for every build below, so the dependency tree is

@@ -16,8 +16,8 @@
 //! exist). The deadline test links an optimised library (this test's own under an
 //! optimised profile such as `ci`, else `cargo build --release -p failpatch --lib`):
 //! the debug library's inference of the pi0.5-shaped policy with
-//! expert routes takes about as long as the 200 ms lead. It demands zero misses when the
-//! worst inference stayed below 160 ms (always with `FAILPATCH_STRICT_DEADLINE=1`).
+//! expert routes takes about as long as the 200 ms lead. It runs with a lead of 20 ticks
+//! (400 ms, ~8x the optimised inference) and demands zero misses and holds.
 //!
 //! Tools: gcc and g++ are required; valgrind, cmake and pkg-config are used when
 //! installed (scripts/test.sh installs them) and their tests are skipped with a message
@@ -427,7 +427,7 @@ fn c_reb_test_passes_linked_shared_and_static() {
     );
     let fixed = build(env, "test_reb.c", "test_reb_static", Link::Static);
     // The static executable must not need libfailpatch.so, nor get an executable stack.
-    if have("readelf") {
+    if optional_tool("readelf") {
         let dynamic = run_ok(
             Command::new("readelf").arg("-dW").arg(&fixed),
             Duration::from_secs(60),
@@ -933,11 +933,15 @@ fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
         .args(["-lfailpatch", "-lpthread"]);
     run_ok(&mut cmd, Duration::from_secs(300));
 
+    // A lead of 20 ticks (400 ms) for an optimised inference of ~50 ms, while nothing else
+    // of this test binary runs: a miss or a hold here is a controller bug, not load.
+    // (Deadline behaviour under load is `failpatch bench --scenario controller`'s job.)
     let r = run_ok(
         Command::new(&exe)
             .arg(env.path("pi05"))
             .arg(env.path("reb1024.safetensors"))
-            .arg("3"),
+            .arg("3")
+            .arg("20"),
         Duration::from_secs(120),
     );
     eprint!("{}", r.stdout);
@@ -945,29 +949,13 @@ fn cpp_controller_meets_its_deadlines_on_the_pi05_shaped_policy() {
     assert_eq!(report.errors, 0, "{}", r.text());
     assert!(report.chunks >= 3, "{}", r.text());
     assert_eq!(report.routes_lines as u64, report.chunks, "{}", r.text());
-    // A miss is the controller's correct answer to an inference longer than the lead
-    // (10 ticks = 200 ms). On a quiet machine the release inference takes well under
-    // that, so there must be none; on a shared machine whose cores are busy (e.g. with
-    // compilers) a chunk can take longer, and then only the counting is checked.
-    // FAILPATCH_STRICT_DEADLINE=1 demands zero misses regardless.
-    let budget_ms = 200.0;
-    let strict = std::env::var_os("FAILPATCH_STRICT_DEADLINE").is_some();
-    if strict || report.worst_inference_ms < 0.8 * budget_ms {
-        assert_eq!(report.misses, 0, "deadline misses: {}", r.text());
-        // The 50-step chunk is the buffer: the robot never has to hold an action.
-        assert_eq!(report.holds, 0, "held actions: {}", r.text());
-    } else {
-        eprintln!(
-            "c_abi: WARNING: the worst inference took {:.1} ms of the {budget_ms} ms lead \
-             (is the machine busy?): {} deadline misses not held against the controller",
-            report.worst_inference_ms, report.misses
-        );
-        assert!(
-            report.misses < report.chunks,
-            "a miss for every chunk: {}",
-            r.text()
-        );
-    }
+    assert_eq!(report.misses, 0, "deadline misses: {}", r.text());
+    // The 50-step chunk is the buffer: the robot never has to hold an action.
+    assert_eq!(report.holds, 0, "held actions: {}", r.text());
+    eprintln!(
+        "c_abi: cpp_controller: worst inference {:.1} ms of the 400 ms lead",
+        report.worst_inference_ms
+    );
     let _ = std::fs::remove_file(env.path("reb1024.safetensors"));
 }
 

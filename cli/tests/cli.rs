@@ -181,10 +181,15 @@ fn patch_precision_bf16_is_close_to_f32_and_unknown_precisions_are_refused() {
         let num: f32 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
         (num / a.iter().map(|x| x * x).sum::<f32>()).sqrt()
     };
+    // Against the patch itself, dZ = Z' - Z (a few % of Z'): bf16 (8-bit mantissa
+    // operands, f32 accumulation) is ~3e-3 off; a tolerance on Z' would let a 20 % error
+    // of dZ through.
+    let dz = |zp: &[f32]| zp.iter().zip(&z).map(|(p, z)| p - z).collect::<Vec<f32>>();
+    let (dz32, dz16) = (dz(&z32), dz(&z16));
     assert!(
-        rel(&z32, &z16) < 1e-2,
-        "Z' bf16 vs f32: {}",
-        rel(&z32, &z16)
+        rel(&dz32, &dz16) < 1e-2,
+        "dZ bf16 vs f32: {}",
+        rel(&dz32, &dz16)
     );
     assert!(rel(&v32, &v16) < 1e-2, "v bf16 vs f32: {}", rel(&v32, &v16));
     let o = failpatch(&[

@@ -1,11 +1,11 @@
 // cpp_controller: a 50 Hz robot control loop on libfailpatch's replanning controller.
 //
-//   cpp_controller POLICY_DIR [REB|-] [SECONDS]
+//   cpp_controller POLICY_DIR [REB|-] [SECONDS] [LEAD_TICKS]
 //
 // Loads the frozen policy in POLICY_DIR (contract 2) and, unless REB is "-" or missing,
 // patches it with that Residual Expert Bank. fp_controller_new starts the inference
-// thread (execute 25 steps of each 50-step chunk, start the next inference 10 ticks
-// before the boundary). The loop then runs at 50 Hz for SECONDS (default 4) against a
+// thread (execute 25 steps of each 50-step chunk, start the next inference LEAD_TICKS,
+// default 10, ticks before the boundary). The loop then runs at 50 Hz for SECONDS (default 4) against a
 // fake robot: each joint follows the commanded action with a first-order lag, the camera
 // image is rendered from the joint state and pushed every tick, the language tokens stay
 // fixed. It prints the routes of every new chunk and, at the end, the deadline
@@ -176,8 +176,8 @@ void observe(const Robot &robot, std::vector<Input> &inputs) {
 }
 
 int run(int argc, char **argv) {
-  if (argc < 2 || argc > 4) {
-    std::fprintf(stderr, "usage: %s POLICY_DIR [REB|-] [SECONDS]\n", argv[0]);
+  if (argc < 2 || argc > 5) {
+    std::fprintf(stderr, "usage: %s POLICY_DIR [REB|-] [SECONDS] [LEAD_TICKS]\n", argv[0]);
     return 2;
   }
   const std::string policy_dir = argv[1];
@@ -185,6 +185,11 @@ int run(int argc, char **argv) {
   const double seconds = argc > 3 ? std::atof(argv[3]) : 4.0;
   if (!(seconds > 0)) {
     std::fprintf(stderr, "SECONDS must be positive\n");
+    return 2;
+  }
+  const long lead_ticks = argc > 4 ? std::atol(argv[4]) : 10;
+  if (lead_ticks < 1) {
+    std::fprintf(stderr, "LEAD_TICKS must be at least 1\n");
     return 2;
   }
   std::printf("failpatch %s, policy %s, REB %s, %.1f s at 50 Hz\n", fp_version(),
@@ -197,7 +202,7 @@ int run(int argc, char **argv) {
 
   fp_controller_options options = fp_controller_options_default();
   options.n_exec = 25;  // execute half of each 50-step chunk, then switch
-  options.lead = 10;    // start the next inference 10 ticks (200 ms) before the boundary
+  options.lead = size_t(lead_ticks);  // start the next inference this many ticks early
   if (options.n_exec > manifest.horizon) options.n_exec = manifest.horizon;
   if (options.lead >= options.n_exec) options.lead = options.n_exec / 2;
   fp_controller *controller = nullptr;

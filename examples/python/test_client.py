@@ -20,6 +20,9 @@ the action-chunk subscriber against a publisher process and `failpatch run --pub
 Run a subset by name: test_client.py test_small test_action_chunks
 """
 
+if not __debug__:
+    raise SystemExit("these checks are asserts: run without -O / PYTHONOPTIMIZE")
+
 import ctypes
 import json
 import os

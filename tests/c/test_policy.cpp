@@ -163,7 +163,10 @@ bool run_cli(const std::string &cli, const std::string &dir, const std::string &
   CHECK(rc == 0, "`%s` exited with %d", cmd.c_str(), rc);
   if (rc != 0) return false;
   st_file f;
-  if (st_open(out.c_str(), &f) != 0) return false;
+  if (st_open(out.c_str(), &f) != 0) {
+    CHECK(false, "open %s (written by `%s`)", out.c_str(), cmd.c_str());
+    return false;
+  }
   actions.assign(H * R, 0.0f);
   routes.assign(N, -1);
   bool ok = st_get_f32(&f, "actions", actions.data(), H * R) == 0 &&

@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
 """Self-checks for make_policy.py and policy_reference.py.
 Run: .venv/bin/python tests/reference/test_policy_reference.py"""
+if not __debug__:
+    raise SystemExit("these checks are asserts: run without -O / PYTHONOPTIMIZE")
+
 import json
 import math
 import os

@@ -1,5 +1,8 @@
 #!/usr/bin/env python3
 """Self-checks for reb_reference.py. Run: python tests/reference/test_reference.py"""
+if not __debug__:
+    raise SystemExit("these checks are asserts: run without -O / PYTHONOPTIMIZE")
+
 import contextlib
 import io
 import json
