@@ -12,69 +12,19 @@
 #![allow(non_camel_case_types)]
 #![allow(clippy::missing_safety_doc)]
 
+pub use crate::status::fp_status;
+use crate::status::{load_status, patch_status, policy_status};
+
 use crate::backend::BackendKind;
 use crate::controller::{Controller, ControllerError, ControllerOptions, TickStatus};
 use crate::policy::{ElemType, Noise, Observation, Policy, PolicyError, TensorData};
-use crate::reb::{LoadError, PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
+use crate::reb::{PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
 use crate::shm::{ActionChunk, ChunkSubscriber, ShmClient, ShmError};
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
 use std::time::Duration;
-
-/// Result of every fallible call. Values are stable: they never change meaning, and
-/// retired values stay reserved.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum fp_status {
-    /// Success.
-    FP_STATUS_OK = 0,
-    /// A required pointer argument was NULL.
-    FP_STATUS_NULL_POINTER = 1,
-    /// An argument is out of range or inconsistent (sizes, options, UTF-8).
-    FP_STATUS_INVALID_ARGUMENT = 2,
-    /// A file could not be read.
-    FP_STATUS_IO = 3,
-    /// A file is malformed (safetensors, ONNX, policy.json, metadata, dtypes).
-    FP_STATUS_INVALID_FORMAT = 4,
-    /// Shapes disagree (a tensor, a buffer length, a width).
-    FP_STATUS_SHAPE_MISMATCH = 5,
-    /// NaN or Inf in weights or inputs.
-    FP_STATUS_NON_FINITE = 6,
-    /// The policy backend failed while loading or running a graph.
-    FP_STATUS_BACKEND = 7,
-    /// A deadline passed (shared-memory client); outputs are untouched.
-    FP_STATUS_TIMEOUT = 8,
-    /// A panic was caught at the boundary (a bug in failpatch).
-    FP_STATUS_PANIC = 9,
-    /// A required component is unavailable (e.g. the ONNX Runtime library).
-    FP_STATUS_UNAVAILABLE = 10,
-}
-
-impl fp_status {
-    /// The status with this numeric value (as carried in a `PatchResponse`); an unknown
-    /// value reads as `FP_STATUS_INVALID_FORMAT` (a response this build cannot interpret).
-    pub fn from_code(code: i32) -> fp_status {
-        use fp_status::*;
-        [
-            FP_STATUS_OK,
-            FP_STATUS_NULL_POINTER,
-            FP_STATUS_INVALID_ARGUMENT,
-            FP_STATUS_IO,
-            FP_STATUS_INVALID_FORMAT,
-            FP_STATUS_SHAPE_MISMATCH,
-            FP_STATUS_NON_FINITE,
-            FP_STATUS_BACKEND,
-            FP_STATUS_TIMEOUT,
-            FP_STATUS_PANIC,
-            FP_STATUS_UNAVAILABLE,
-        ]
-        .into_iter()
-        .find(|s| *s as i32 == code)
-        .unwrap_or(FP_STATUS_INVALID_FORMAT)
-    }
-}
 
 /// Dimensions of a REB.
 #[repr(C)]
@@ -411,53 +361,6 @@ fn c_str<'a>(ptr: *const c_char, name: &str) -> Result<&'a str, fp_status> {
             format!("`{name}` is not UTF-8"),
         )
     })
-}
-
-fn load_status(e: &LoadError) -> fp_status {
-    match e {
-        LoadError::Io { .. } => fp_status::FP_STATUS_IO,
-        LoadError::NonFinite { .. } => fp_status::FP_STATUS_NON_FINITE,
-        LoadError::WrongShape { .. } | LoadError::ExpertCount { .. } => {
-            fp_status::FP_STATUS_SHAPE_MISMATCH
-        }
-        _ => fp_status::FP_STATUS_INVALID_FORMAT,
-    }
-}
-
-pub(crate) fn patch_status(e: &PatchError) -> fp_status {
-    match e {
-        PatchError::NonFiniteHidden { .. } | PatchError::HiddenOverflow => {
-            fp_status::FP_STATUS_NON_FINITE
-        }
-        PatchError::NoActionProjection | PatchError::RowsOutOfRange { .. } => {
-            fp_status::FP_STATUS_INVALID_ARGUMENT
-        }
-        _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
-    }
-}
-
-fn policy_status(e: &PolicyError) -> fp_status {
-    use crate::backend::BackendError;
-    use crate::policy::graph::GraphError;
-    use crate::policy::{ManifestError, ObservationError};
-    match e {
-        PolicyError::Manifest(ManifestError::Io { .. })
-        | PolicyError::Graph(GraphError::Io { .. }) => fp_status::FP_STATUS_IO,
-        PolicyError::Manifest(_)
-        | PolicyError::Graph(_)
-        | PolicyError::ActionProj { .. }
-        | PolicyError::UnfedInput { .. } => fp_status::FP_STATUS_INVALID_FORMAT,
-        PolicyError::Backend(BackendError::Unavailable { .. }) => fp_status::FP_STATUS_UNAVAILABLE,
-        PolicyError::Backend(_) => fp_status::FP_STATUS_BACKEND,
-        PolicyError::Observation(ObservationError::NonFinite { .. }) => {
-            fp_status::FP_STATUS_NON_FINITE
-        }
-        PolicyError::Noise {
-            non_finite: true, ..
-        } => fp_status::FP_STATUS_NON_FINITE,
-        PolicyError::Patch { source, .. } => patch_status(source),
-        _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
-    }
 }
 
 /// The library version, e.g. "0.1.0" (static storage).

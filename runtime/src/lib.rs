@@ -15,6 +15,7 @@ pub mod policy;
 pub mod reb;
 pub mod rt;
 pub mod shm;
+pub mod status;
 pub mod tensor_file;
 
 pub use reb::{

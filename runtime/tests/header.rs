@@ -12,6 +12,7 @@ fn the_checked_in_header_matches_a_fresh_generation() {
     let bindings = cbindgen::Builder::new()
         .with_config(config)
         .with_src(crate_dir.join("src/ffi.rs"))
+        .with_src(crate_dir.join("src/status.rs"))
         .generate()
         .expect("cbindgen generates the header");
     let mut fresh = Vec::new();

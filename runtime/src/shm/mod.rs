@@ -70,15 +70,15 @@ pub enum ShmError {
 
 impl ShmError {
     /// The `fp_status` code for this error.
-    pub fn status(&self) -> crate::ffi::fp_status {
-        use crate::ffi::fp_status::*;
+    pub fn status(&self) -> crate::status::fp_status {
+        use crate::status::fp_status::*;
         match self {
             ShmError::InvalidArgument(_) | ShmError::InvalidServiceName { .. } => {
                 FP_STATUS_INVALID_ARGUMENT
             }
             ShmError::Ipc { .. } | ShmError::Unavailable(_) => FP_STATUS_UNAVAILABLE,
             ShmError::Timeout(_) => FP_STATUS_TIMEOUT,
-            ShmError::Rejected(code) => crate::ffi::fp_status::from_code(*code),
+            ShmError::Rejected(code) => crate::status::fp_status::from_code(*code),
             ShmError::BadResponse(_) => FP_STATUS_INVALID_FORMAT,
             ShmError::Interrupted => FP_STATUS_UNAVAILABLE,
         }

@@ -405,7 +405,7 @@ enum Answer {
 }
 
 fn patch_status(e: &PatchError) -> i32 {
-    crate::ffi::patch_status(e) as i32
+    crate::status::patch_status(e) as i32
 }
 
 fn elapsed_ns(start: Instant) -> u32 {

@@ -222,13 +222,13 @@ impl UdsServer {
                 .and_then(|valid| {
                     if valid.return_hidden {
                         // Z' is not part of this exchange.
-                        Err(crate::ffi::fp_status::FP_STATUS_INVALID_ARGUMENT as i32)
+                        Err(crate::status::fp_status::FP_STATUS_INVALID_ARGUMENT as i32)
                     } else {
                         let rows = valid.rows;
                         patcher
                             .patch(&z[..len], rows, d, Some(&mut v[..rows * a]), None)
                             .map(|info| (rows, info))
-                            .map_err(|e| crate::ffi::patch_status(&e) as i32)
+                            .map_err(|e| crate::status::patch_status(&e) as i32)
                     }
                 });
             let (response, v_len) = match outcome {

@@ -149,11 +149,13 @@ impl RequestError {
     pub fn status(&self) -> i32 {
         match self {
             RequestError::UnknownVersion(_) | RequestError::UnknownFlags(_) => {
-                crate::ffi::fp_status::FP_STATUS_INVALID_FORMAT as i32
+                crate::status::fp_status::FP_STATUS_INVALID_FORMAT as i32
             }
-            RequestError::Rows { .. } => crate::ffi::fp_status::FP_STATUS_INVALID_ARGUMENT as i32,
+            RequestError::Rows { .. } => {
+                crate::status::fp_status::FP_STATUS_INVALID_ARGUMENT as i32
+            }
             RequestError::Dim { .. } | RequestError::PayloadLength { .. } => {
-                crate::ffi::fp_status::FP_STATUS_SHAPE_MISMATCH as i32
+                crate::status::fp_status::FP_STATUS_SHAPE_MISMATCH as i32
             }
         }
     }
