@@ -597,6 +597,29 @@ enum fp_status fp_shm_client_patch(struct fp_shm_client *client,
                                    struct fp_patch_info *info_out);
 
 /**
+ * Loans a request of `rows` rows (`rows * dim` floats, `dim` as opened) in the client's
+ * shared memory and writes its address to `z_out`: write Z there directly (e.g. one copy
+ * from a GPU), then call `fp_shm_client_send_loaned`. The pointer is valid until that
+ * call, the next loan or `fp_shm_client_free`; a new loan releases an unsent one.
+ * Allocates nothing beyond iceoryx2's loan.
+ */
+enum fp_status fp_shm_client_loan(struct fp_shm_client *client, size_t rows, float **z_out);
+
+/**
+ * Sends the request of the last `fp_shm_client_loan`, whose `rows * dim` floats the
+ * caller has all written, and waits at most `deadline_ns` from this call: outputs,
+ * statuses and guarantees as `fp_shm_client_patch`. `FP_STATUS_INVALID_ARGUMENT` when
+ * nothing is loaned (each loan is sent once).
+ */
+enum fp_status fp_shm_client_send_loaned(struct fp_shm_client *client,
+                                         uint64_t deadline_ns,
+                                         float *action_out,
+                                         size_t action_len,
+                                         float *hidden_out,
+                                         size_t hidden_len,
+                                         struct fp_patch_info *info_out);
+
+/**
  * Subscribes to the action-chunk service `service` (contract 3, e.g.
  * "failpatch/actions"), creating it when no publisher has yet, so it may start first.
  * Chunks published before the subscriber exists are not delivered. One thread at a

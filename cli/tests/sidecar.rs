@@ -295,6 +295,30 @@ fn a_killed_sidecar_times_out_and_a_restarted_one_serves_the_same_client() {
     std::thread::sleep(Duration::from_millis(50));
     assert_eq!(patch_until_served(&mut client, &z, ROWS).0, served_v);
 
+    // Zero-copy on the caller's side: Z written straight into the loaned request.
+    let slot = client.loan(ROWS).unwrap();
+    assert_eq!(slot.len(), ROWS * D);
+    for (s, x) in slot.iter_mut().zip(&z) {
+        s.write(*x);
+    }
+    let mut loaned_v = vec![0.0; ROWS * A];
+    // SAFETY: every value of the loan was written just above.
+    unsafe { client.send_loaned(Duration::from_secs(30), &mut loaned_v, None) }.unwrap();
+    assert_eq!(
+        loaned_v, served_v,
+        "a loaned request is answered as a copied one"
+    );
+    // SAFETY: nothing is loaned, so nothing is read.
+    let again = unsafe { client.send_loaned(Duration::from_secs(1), &mut loaned_v, None) };
+    assert!(
+        matches!(again, Err(ShmError::InvalidArgument(_))),
+        "{again:?}"
+    );
+    assert!(matches!(
+        client.loan(ROWS + 1),
+        Err(ShmError::InvalidArgument(_))
+    ));
+
     // A stopped sidecar (SIGSTOP): short deadlines time out, outputs untouched, more
     // requests than iceoryx2 buffers per client; resumed, it skips the abandoned ones and
     // serves the next request.

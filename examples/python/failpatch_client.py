@@ -297,6 +297,7 @@ class FailPatchClient:
         self.misses = 0  # requests that returned None (deadline passed or no sidecar)
         self.stale_discarded = 0  # responses whose seq did not match (dropped)
         self._last_round_trip = SPIN_FLOOR_S
+        self._loan = None  # (request, rows) of loan() until send_loaned()
         self.node = _new_node(node_name or f"failpatch-py-client-{os.getpid()}")
         try:
             self._service = (
@@ -362,6 +363,49 @@ class FailPatchClient:
         res = self.request(
             z, deadline_s, flags=flags, rows=rows, dim=dim, episode=episode, chunk=chunk, step=step
         )
+        return self._result(res, rows, dim, return_hidden)
+
+    def loan(self, rows: int) -> np.ndarray:
+        """Loans a request of `rows` rows in shared memory, as a writable float32 array
+        [rows, dim] over it: write Z into it directly (from PyTorch: one
+        `torch.from_numpy(view).copy_(z)` from the GPU, no host-side copy after that),
+        then call send_loaned(). A new loan releases an unsent one."""
+        if not 1 <= rows <= self.max_rows:
+            raise ValueError(f"rows = {rows} is outside 1..={self.max_rows} (max_rows)")
+        self._drop_loan()
+        req = self._client.loan_slice_uninit(rows * self.dim)
+        self._loan = (req, int(rows))
+        return _f32_view(req.payload_ptr, rows * self.dim).reshape(rows, self.dim)
+
+    def send_loaned(
+        self, deadline_s: float, return_hidden: bool = False, *, episode: int = 0, chunk: int = 0, step: int = 0
+    ):
+        """Sends the request of the last loan() (every value written) and returns what
+        patch() returns, or None when the deadline passed."""
+        if self._loan is None:
+            raise ValueError("no loaned request to send: call loan() first")
+        req, rows = self._loan
+        self._loan = None
+        t_end = time.monotonic() + deadline_s
+        if deadline_s <= 0:
+            req.delete()
+            self.misses += 1
+            return None
+        flags = FLAG_RETURN_HIDDEN if return_hidden else 0
+        res = self._send(req, t_end, WIRE_VERSION, flags, rows, self.dim, episode, chunk, step)
+        return self._result(res, rows, self.dim, return_hidden)
+
+    def _drop_loan(self) -> None:
+        if self.__dict__.get("_loan") is not None:
+            req, _ = self._loan
+            self._loan = None
+            try:
+                req.delete()
+            except Exception:
+                pass
+
+    def _result(self, res, rows: int, dim: int, return_hidden: bool):
+        """patch()'s return value from a (header, payload) answer."""
         if res is None:
             return None
         header, payload = res
@@ -412,14 +456,20 @@ class FailPatchClient:
             rows = np.shape(payload)[0] if np.ndim(payload) >= 2 else 1
         if dim is None:
             dim = self.dim
-        seq = next(self._seq)
-
-        # Old wake-ups (answers to requests we gave up on) must not cut this wait short.
-        self._drain_events()
-
         req = self._client.loan_slice_uninit(n)
         try:
             _f32_view(req.payload_ptr, n)[:] = flat
+        except BaseException:
+            req.delete()
+            raise
+        return self._send(req, t_end, version, flags, rows, dim, episode, chunk, step)
+
+    def _send(self, req, t_end, version, flags, rows, dim, episode, chunk, step):
+        """Writes the header of the loaned, filled `req`, sends it and awaits the answer."""
+        seq = next(self._seq)
+        # Old wake-ups (answers to requests we gave up on) must not cut this wait short.
+        self._drain_events()
+        try:
             hdr = PatchRequest.from_address(req.user_header_ptr)
             hdr.version = version
             hdr.flags = flags
@@ -447,6 +497,7 @@ class FailPatchClient:
 
     def close(self) -> None:
         """Release the ports and the node (also done by the garbage collector)."""
+        self._drop_loan()
         for attr in ("_listener", "_notifier", "_client", "_service", "node"):
             obj = self.__dict__.pop(attr, None)
             if obj is not None and hasattr(obj, "delete"):

@@ -288,13 +288,24 @@ def run_reb(tag, d, d_e, K, A, timing=False):
     client.arm()
     armed = client.patch(z, SLOW)
     assert armed is not None and np.array_equal(armed[0], good[0]), f"{tag}: arm() changed the answer"
+    # loan() + send_loaned(): Z written straight into shared memory, the same answer.
+    view = client.loan(z.shape[0])
+    assert view.shape == z.shape and view.dtype == np.float32 and view.flags.writeable
+    view[:] = z
+    loaned = client.send_loaned(SLOW)
+    assert loaned is not None and np.array_equal(loaned[0], good[0]), f"{tag}: loaned request answered differently"
+    try:
+        client.send_loaned(SLOW)
+        raise AssertionError("send_loaned() without a loan must raise")
+    except ValueError:
+        pass
     sc.proc.send_signal(signal.SIGSTOP)
     for _ in range(12):
         assert client.patch(z, 0.001) is None, "a stopped sidecar cannot answer"
     sc.proc.send_signal(signal.SIGCONT)
     res = wait_served(client, z, sc)
     close(res[0], good[0], f"{tag} v after SIGCONT")
-    print(f"[{tag}] arm() then patch: same answer; stopped sidecar: None at 1 ms deadlines, served after SIGCONT")
+    print(f"[{tag}] arm() then patch, and loan() + send_loaned(): same answer; stopped sidecar: None at 1 ms deadlines, served after SIGCONT")
 
     if timing:
         measure_rtt(client, z, tag)

@@ -270,6 +270,8 @@ const _: () = {
 pub struct fp_shm_client {
     client: ShmClient,
     max_rows: usize,
+    /// Rows of the request `fp_shm_client_loan` handed out (0: none).
+    loaned_rows: usize,
 }
 
 /// A subscriber of an action-chunk service (contract 3; one thread at a time).
@@ -1004,7 +1006,11 @@ pub unsafe extern "C" fn fp_shm_client_open(
         quiet_iceoryx2_by_default();
         match ShmClient::open(service, max_rows, dim) {
             Ok(client) => {
-                *out = Box::into_raw(Box::new(fp_shm_client { client, max_rows }));
+                *out = Box::into_raw(Box::new(fp_shm_client {
+                    client,
+                    max_rows,
+                    loaned_rows: 0,
+                }));
                 fp_status::FP_STATUS_OK
             }
             Err(e) => shm_fail(&e),
@@ -1067,12 +1073,6 @@ pub unsafe extern "C" fn fp_shm_client_patch(
         if hidden.is_null() {
             return fail(fp_status::FP_STATUS_NULL_POINTER, "`hidden` is NULL");
         }
-        if action_out.is_null() && action_len != 0 {
-            return fail(
-                fp_status::FP_STATUS_NULL_POINTER,
-                "`action_out` is NULL (pass NULL only with action_len 0)",
-            );
-        }
         if dim != c.client.dim() {
             return fail(
                 fp_status::FP_STATUS_SHAPE_MISMATCH,
@@ -1093,40 +1093,156 @@ pub unsafe extern "C" fn fp_shm_client_patch(
         }
         // At most max_rows * dim, which the client's shared memory already holds.
         let n = rows * dim;
-        if !hidden_out.is_null() && hidden_len != n {
+        // SAFETY: the caller guarantees the outputs hold their stated lengths.
+        let (action, patched) =
+            match unsafe { patch_outputs(action_out, action_len, hidden_out, hidden_len, n) } {
+                Ok(outputs) => outputs,
+                Err(status) => return status,
+            };
+        // SAFETY: the caller guarantees `hidden` holds rows * dim floats.
+        let hidden = unsafe { std::slice::from_raw_parts(hidden, n) };
+        let deadline = Duration::from_nanos(deadline_ns);
+        finish_patch(
+            c.client.patch(hidden, rows, deadline, action, patched),
+            info_out,
+        )
+    })
+}
+
+/// Loans a request of `rows` rows (`rows * dim` floats, `dim` as opened) in the client's
+/// shared memory and writes its address to `z_out`: write Z there directly (e.g. one copy
+/// from a GPU), then call `fp_shm_client_send_loaned`. The pointer is valid until that
+/// call, the next loan or `fp_shm_client_free`; a new loan releases an unsent one.
+/// Allocates nothing beyond iceoryx2's loan.
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_client_loan(
+    client: *mut fp_shm_client,
+    rows: usize,
+    z_out: *mut *mut f32,
+) -> fp_status {
+    ffi!({
+        let c = need_mut!(client, "client");
+        let z_out = need_mut!(z_out, "z_out");
+        c.loaned_rows = 0;
+        if rows == 0 || rows > c.max_rows {
             return fail(
-                fp_status::FP_STATUS_SHAPE_MISMATCH,
-                format!("hidden_len is {hidden_len}, expected rows * dim = {n}"),
+                fp_status::FP_STATUS_INVALID_ARGUMENT,
+                format!(
+                    "rows = {rows} is outside 1..={} (the client's max_rows)",
+                    c.max_rows
+                ),
             );
         }
-        // SAFETY: the caller guarantees `hidden` holds rows * dim floats and the outputs
-        // hold their stated lengths.
-        let hidden = unsafe { std::slice::from_raw_parts(hidden, n) };
-        let action: &mut [f32] = if action_out.is_null() {
-            &mut []
-        } else {
-            unsafe { std::slice::from_raw_parts_mut(action_out, action_len) }
-        };
-        let patched = if hidden_out.is_null() {
-            None
-        } else {
-            Some(unsafe { std::slice::from_raw_parts_mut(hidden_out, hidden_len) })
-        };
-        let deadline = Duration::from_nanos(deadline_ns);
-        match c.client.patch(hidden, rows, deadline, action, patched) {
-            Ok(p) => {
-                if let Some(out) = unsafe { info_out.as_mut() } {
-                    *out = fp_patch_info {
-                        route: p.route,
-                        num_routes: p.num_routes,
-                        probs: p.probs,
-                    };
-                }
+        match c.client.loan(rows) {
+            Ok(z) => {
+                *z_out = z.as_mut_ptr().cast();
+                c.loaned_rows = rows;
                 fp_status::FP_STATUS_OK
             }
             Err(e) => shm_fail(&e),
         }
     })
+}
+
+/// Sends the request of the last `fp_shm_client_loan`, whose `rows * dim` floats the
+/// caller has all written, and waits at most `deadline_ns` from this call: outputs,
+/// statuses and guarantees as `fp_shm_client_patch`. `FP_STATUS_INVALID_ARGUMENT` when
+/// nothing is loaned (each loan is sent once).
+#[no_mangle]
+pub unsafe extern "C" fn fp_shm_client_send_loaned(
+    client: *mut fp_shm_client,
+    deadline_ns: u64,
+    action_out: *mut f32,
+    action_len: usize,
+    hidden_out: *mut f32,
+    hidden_len: usize,
+    info_out: *mut fp_patch_info,
+) -> fp_status {
+    ffi!({
+        let c = need_mut!(client, "client");
+        let rows = c.loaned_rows;
+        if rows == 0 {
+            return fail(
+                fp_status::FP_STATUS_INVALID_ARGUMENT,
+                "no loaned request to send: call fp_shm_client_loan first",
+            );
+        }
+        let n = rows * c.client.dim();
+        // SAFETY: the caller guarantees the outputs hold their stated lengths.
+        let (action, patched) =
+            match unsafe { patch_outputs(action_out, action_len, hidden_out, hidden_len, n) } {
+                Ok(outputs) => outputs,
+                Err(status) => return status,
+            };
+        c.loaned_rows = 0;
+        let deadline = Duration::from_nanos(deadline_ns);
+        // SAFETY: the caller wrote every float of the loan (this function's contract).
+        finish_patch(
+            unsafe { c.client.send_loaned(deadline, action, patched) },
+            info_out,
+        )
+    })
+}
+
+/// The output buffers of a patch: `action_out` may be NULL only with `action_len` 0;
+/// `hidden_out`, when not NULL, must hold `n` (rows * dim) floats.
+///
+/// # Safety
+/// Non-NULL pointers hold their stated lengths.
+unsafe fn patch_outputs<'a>(
+    action_out: *mut f32,
+    action_len: usize,
+    hidden_out: *mut f32,
+    hidden_len: usize,
+    n: usize,
+) -> Result<(&'a mut [f32], Option<&'a mut [f32]>), fp_status> {
+    if action_out.is_null() && action_len != 0 {
+        return Err(fail(
+            fp_status::FP_STATUS_NULL_POINTER,
+            "`action_out` is NULL (pass NULL only with action_len 0)",
+        ));
+    }
+    if !hidden_out.is_null() && hidden_len != n {
+        return Err(fail(
+            fp_status::FP_STATUS_SHAPE_MISMATCH,
+            format!("hidden_len is {hidden_len}, expected rows * dim = {n}"),
+        ));
+    }
+    let action: &mut [f32] = if action_out.is_null() {
+        &mut []
+    } else {
+        // SAFETY: non-NULL, `action_len` floats (the caller's guarantee).
+        unsafe { std::slice::from_raw_parts_mut(action_out, action_len) }
+    };
+    let patched = if hidden_out.is_null() {
+        None
+    } else {
+        // SAFETY: non-NULL, `hidden_len` floats (the caller's guarantee).
+        Some(unsafe { std::slice::from_raw_parts_mut(hidden_out, hidden_len) })
+    };
+    Ok((action, patched))
+}
+
+/// The status of a finished patch, with its route written to `info_out` (may be NULL)
+/// on success.
+fn finish_patch(
+    result: Result<crate::shm::ShmPatch, ShmError>,
+    info_out: *mut fp_patch_info,
+) -> fp_status {
+    match result {
+        Ok(p) => {
+            // SAFETY: NULL or a valid fp_patch_info (the caller's guarantee).
+            if let Some(out) = unsafe { info_out.as_mut() } {
+                *out = fp_patch_info {
+                    route: p.route,
+                    num_routes: p.num_routes,
+                    probs: p.probs,
+                };
+            }
+            fp_status::FP_STATUS_OK
+        }
+        Err(e) => shm_fail(&e),
+    }
 }
 
 /// Subscribes to the action-chunk service `service` (contract 3, e.g.

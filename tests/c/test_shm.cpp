@@ -336,6 +336,29 @@ void test_patch(const std::string &reb, const std::string &service, const std::s
                                    armed.action.size(), nullptr, 0, nullptr),
                FP_STATUS_OK);
   CHECK(armed.action == first.action, "v after arm differs");
+  // Zero-copy on the caller's side: Z written straight into the loaned request.
+  {
+    float *slot = nullptr;
+    Outputs loaned;
+    CHECK_STATUS(fp_shm_client_loan(nullptr, ROWS, &slot), FP_STATUS_NULL_POINTER);
+    CHECK_STATUS(fp_shm_client_loan(c, ROWS, nullptr), FP_STATUS_NULL_POINTER);
+    CHECK_STATUS(fp_shm_client_loan(c, 0, &slot), FP_STATUS_INVALID_ARGUMENT);
+    CHECK_STATUS(fp_shm_client_send_loaned(c, 2000 * kMs, loaned.action.data(),
+                                           loaned.action.size(), nullptr, 0, nullptr),
+                 FP_STATUS_INVALID_ARGUMENT);
+    CHECK(loaned.untouched(), "send_loaned without a loan wrote outputs");
+    CHECK_STATUS(fp_shm_client_loan(c, ROWS, &slot), FP_STATUS_OK);
+    CHECK(slot != nullptr, "no loan address");
+    if (slot) std::memcpy(slot, hidden.data(), size_t(ROWS) * D * sizeof(float));
+    CHECK_STATUS(fp_shm_client_send_loaned(c, 2000 * kMs, loaned.action.data(),
+                                           loaned.action.size(), nullptr, 0, &loaned.info),
+                 FP_STATUS_OK);
+    CHECK(loaned.action == first.action, "v of a loaned request differs");
+    CHECK(loaned.info.route == first.info.route, "route of a loaned request differs");
+    CHECK_STATUS(fp_shm_client_send_loaned(c, 2000 * kMs, loaned.action.data(),
+                                           loaned.action.size(), nullptr, 0, nullptr),
+                 FP_STATUS_INVALID_ARGUMENT);
+  }
   CHECK(std::memcmp(v.hidden.data(), Outputs().hidden.data(), v.hidden.size() * 4) == 0,
         "hidden_out NULL, yet Z' written");
   // Fewer rows than max_rows: the first rows of the answer are the same rows' patch only

@@ -10,6 +10,7 @@
 //! again on the next request (iceoryx2 connects ports on every send). [`ShmClient::arm`]
 //! wakes the sidecar ahead of a request.
 
+use std::mem::MaybeUninit;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::client::Client;
@@ -47,6 +48,15 @@ const SPIN_FLOOR: Duration = Duration::from_micros(150);
 const SPIN_CAP: Duration = Duration::from_millis(3);
 
 type PatchClient = Client<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
+type LoanedRequest = iceoryx2::request_mut_uninit::RequestMutUninit<
+    ipc::Service,
+    [MaybeUninit<f32>],
+    PatchRequest,
+    [f32],
+    PatchResponse,
+>;
+type Request =
+    iceoryx2::request_mut::RequestMut<ipc::Service, [f32], PatchRequest, [f32], PatchResponse>;
 
 /// A connection to one patch service; one thread at a time.
 pub struct ShmClient {
@@ -60,6 +70,8 @@ pub struct ShmClient {
     seq: u64,
     /// Round trip of the last answered request.
     last_round_trip: Duration,
+    /// The request [`ShmClient::loan`] handed out, with its rows, until it is sent.
+    loaned: Option<(LoanedRequest, usize)>,
     _node: Node<ipc::Service>,
 }
 
@@ -117,6 +129,7 @@ impl ShmClient {
             dim,
             seq: 0,
             last_round_trip: SPIN_FLOOR,
+            loaned: None,
             _node: node,
         })
     }
@@ -151,12 +164,7 @@ impl ShmClient {
         hidden_out: Option<&mut [f32]>,
     ) -> Result<ShmPatch, ShmError> {
         let start = Instant::now();
-        if rows == 0 || rows > self.max_rows {
-            return Err(ShmError::InvalidArgument(format!(
-                "rows = {rows} is outside 1..={}",
-                self.max_rows
-            )));
-        }
+        self.check_rows(rows)?;
         if hidden.len() != rows * self.dim {
             return Err(ShmError::InvalidArgument(format!(
                 "hidden holds {} values, expected rows * dim = {}",
@@ -164,7 +172,72 @@ impl ShmClient {
                 rows * self.dim
             )));
         }
-        if let Some(z) = &hidden_out {
+        self.check_hidden_out(rows, &hidden_out)?;
+        let request = self
+            .client
+            .loan_slice_uninit(rows * self.dim)
+            .map_err(|e| ipc_error("loan a request", &self.service, e))?
+            .write_from_slice(hidden);
+        self.send_and_wait(start, request, rows, deadline, action_out, hidden_out)
+    }
+
+    /// Loans a request of `rows` rows straight from the client's shared memory, for the
+    /// caller to write Z into (no copy on the caller's side: e.g. a GPU tensor copied
+    /// once, into the loan); [`ShmClient::send_loaned`] sends it. A new loan releases
+    /// the previous unsent one. Allocates nothing beyond iceoryx2's loan.
+    pub fn loan(&mut self, rows: usize) -> Result<&mut [MaybeUninit<f32>], ShmError> {
+        self.check_rows(rows)?;
+        self.loaned = None;
+        let request = self
+            .client
+            .loan_slice_uninit(rows * self.dim)
+            .map_err(|e| ipc_error("loan a request", &self.service, e))?;
+        let (request, _) = self.loaned.insert((request, rows));
+        Ok(request.payload_mut())
+    }
+
+    /// Sends the request of the last [`ShmClient::loan`] and waits up to `deadline`
+    /// (from this call) for its answer, as [`ShmClient::patch`] does.
+    ///
+    /// # Safety
+    /// Every one of the loan's `rows * dim` values must have been written.
+    pub unsafe fn send_loaned(
+        &mut self,
+        deadline: Duration,
+        action_out: &mut [f32],
+        hidden_out: Option<&mut [f32]>,
+    ) -> Result<ShmPatch, ShmError> {
+        let start = Instant::now();
+        let Some((request, rows)) = self.loaned.take() else {
+            return Err(ShmError::InvalidArgument(
+                "no loaned request to send: call loan first".into(),
+            ));
+        };
+        if let Err(e) = self.check_hidden_out(rows, &hidden_out) {
+            self.loaned = Some((request, rows));
+            return Err(e);
+        }
+        // SAFETY: the caller wrote every value of the loan.
+        let request = unsafe { request.assume_init() };
+        self.send_and_wait(start, request, rows, deadline, action_out, hidden_out)
+    }
+
+    fn check_rows(&self, rows: usize) -> Result<(), ShmError> {
+        if rows == 0 || rows > self.max_rows {
+            return Err(ShmError::InvalidArgument(format!(
+                "rows = {rows} is outside 1..={}",
+                self.max_rows
+            )));
+        }
+        Ok(())
+    }
+
+    fn check_hidden_out(
+        &self,
+        rows: usize,
+        hidden_out: &Option<&mut [f32]>,
+    ) -> Result<(), ShmError> {
+        if let Some(z) = hidden_out {
             if z.len() != rows * self.dim {
                 return Err(ShmError::InvalidArgument(format!(
                     "hidden_out holds {} values, expected rows * dim = {}",
@@ -173,12 +246,21 @@ impl ShmClient {
                 )));
             }
         }
+        Ok(())
+    }
+
+    /// Writes the header, sends, notifies request-ready and waits (see the module doc).
+    fn send_and_wait(
+        &mut self,
+        start: Instant,
+        mut request: Request,
+        rows: usize,
+        deadline: Duration,
+        action_out: &mut [f32],
+        hidden_out: Option<&mut [f32]>,
+    ) -> Result<ShmPatch, ShmError> {
         self.seq += 1;
         let seq = self.seq;
-        let mut request = self
-            .client
-            .loan_slice_uninit(rows * self.dim)
-            .map_err(|e| ipc_error("loan a request", &self.service, e))?;
         *request.user_header_mut() = PatchRequest {
             version: WIRE_VERSION,
             flags: if hidden_out.is_some() {
@@ -194,7 +276,6 @@ impl ShmClient {
             dim: self.dim as u32,
         };
         let pending = request
-            .write_from_slice(hidden)
             .send()
             .map_err(|e| ipc_error("send a request", &self.service, e))?;
         if let Err(e) = self.request_ready.notify() {
