@@ -37,6 +37,9 @@ if [[ ! -x .venv/bin/python ]] || ! cmp -s "$req" .venv/.requirements 2>/dev/nul
   .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
   cp "$req" .venv/.requirements
 fi
+# The failpatch Python package (python/), reinstalled from this checkout every run.
+.venv/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation \
+  --force-reinstall ./python
 
 # The Python checks are asserts: never let -O (PYTHONOPTIMIZE) strip them.
 unset PYTHONOPTIMIZE

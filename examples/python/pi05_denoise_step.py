@@ -24,13 +24,11 @@ This file runs with numpy only (a toy "action expert" stands in for the transfor
 """
 
 import argparse
-import os
 import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from failpatch_client import FailPatchClient, PatchRejected, SidecarUnavailable  # noqa: E402
+from failpatch.shm import FailPatchClient, PatchRejected, SidecarUnavailable  # noqa: E402  (pip install ./python)
 
 H, D, A, NUM_STEPS = 50, 1024, 32, 10
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""End-to-end test of failpatch_client.py against a real `failpatch sidecar`.
+"""End-to-end test of the failpatch Python package (failpatch.shm) against a real `failpatch sidecar`.
 
 Run:  .venv/bin/python examples/python/test_client.py
       FAILPATCH_BIN=target/release/failpatch .venv/bin/python examples/python/test_client.py
@@ -39,11 +39,10 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
-sys.path.insert(0, HERE)
 
 import iceoryx2 as iox2  # noqa: E402
 
-import failpatch_client as fp  # noqa: E402
+import failpatch.shm as fp  # noqa: E402  (the installed package: pip install ./python)
 
 iox2.set_log_level_from_env_or(iox2.LogLevel.Error)  # hides "No config file was loaded"
 
@@ -364,9 +363,8 @@ def test_default_dims():
 
 _PUBLISHER = r"""
 import ctypes, sys
-sys.path.insert(0, sys.argv[1])
 import numpy as np, iceoryx2 as iox2
-import failpatch_client as fp
+import failpatch.shm as fp
 iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
 node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
 pub = (node.service_builder(iox2.ServiceName.new(sys.argv[2])).publish_subscribe(iox2.Slice[ctypes.c_float])

@@ -1,9 +1,10 @@
-"""Python client for the failpatch sidecar (contract 3, docs/contracts/3-shared-memory.md: iceoryx2 0.10).
+"""failpatch.shm: the client of the failpatch sidecar (contract 3,
+docs/contracts/3-shared-memory.md: iceoryx2 0.10).
 
-    pip install iceoryx2==0.10.0 numpy
+    pip install ./python                               # the failpatch package (numpy, iceoryx2)
     failpatch sidecar --reb reb.safetensors            # in another process
 
-    from failpatch_client import FailPatchClient
+    from failpatch.shm import FailPatchClient
     client = FailPatchClient()                        # service "failpatch/patch"
     res = client.patch(hidden, deadline_s=0.005)      # hidden: [rows, dim] (or [1, rows, dim])
     if res is None:                                   # deadline passed / no sidecar
