@@ -2,6 +2,9 @@
 //! d_e = 704, K = 8, A = 32): same routes, `v` and `Z'` within a bf16-derived tolerance,
 //! and the AVX512-BF16 kernel against the portable bf16 fallback.
 
+#[path = "common/kernels.rs"]
+mod kernels;
+
 use failpatch::kernels::Bf16Kernel;
 use failpatch::reb::InitOptions;
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
@@ -129,12 +132,13 @@ fn bf16_kernels_match_the_portable_bf16_fallback() {
     assert!(portable.set_bf16_kernel(Bf16Kernel::Portable));
     let portable = Arc::new(portable);
     let z = hidden_states(9);
-    for kernel in [Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16] {
+    for kernel in kernels::bf16_kernels("bf16_patch", &[Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16]) {
         let mut native = paper_reb();
-        if !native.set_bf16_kernel(kernel) {
-            eprintln!("{}: not supported on this CPU", kernel.name());
-            continue;
-        }
+        assert!(
+            native.set_bf16_kernel(kernel),
+            "{} is supported",
+            kernel.name()
+        );
         let native = Arc::new(native);
         for route in [1, 5, 8] {
             let mode = RouteMode::Expert(route);

@@ -4,6 +4,8 @@
 
 #[path = "common/bins.rs"]
 mod bins;
+#[path = "common/kernels.rs"]
+mod kernels;
 
 #[path = "../../tests/common/mod.rs"]
 mod common;
@@ -96,10 +98,7 @@ fn golden_dir() -> tempfile::TempDir {
 fn rust_api_matches_the_numpy_reference_with_every_kernel() {
     let dir = golden_dir();
     let dir = dir.path();
-    let kernels: Vec<Kernel> = [Kernel::Avx512, Kernel::Avx2, Kernel::Portable]
-        .into_iter()
-        .filter(|k| k.is_supported())
-        .collect();
+    let kernels: Vec<Kernel> = kernels::f32_kernels("golden");
     for case in cases(dir) {
         let hidden = read_f32(&dir.join(&case.hidden), "action_hidden").unwrap();
         let d = *hidden.shape.last().unwrap();

@@ -1,13 +1,15 @@
 //! `Patcher::patch` performs zero heap allocations: counted by a global allocator that
 //! tallies every allocation made on the calling thread.
 
-use failpatch::kernels::{Bf16Kernel, Kernel};
+use failpatch::kernels::Bf16Kernel;
 use failpatch::reb::InitOptions;
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
 use std::sync::Arc;
 
 #[path = "common/counting_alloc.rs"]
 mod counting_alloc;
+#[path = "common/kernels.rs"]
+mod kernels;
 use counting_alloc::allocations;
 
 #[test]
@@ -30,13 +32,18 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
     let mut patched = vec![0.0; 50 * d];
     // Every f32 kernel, then every bf16 kernel (bf16 weights, activations rounded per
     // call into the patcher's scratch).
-    let f32_kernels = [Kernel::Avx512, Kernel::Avx2, Kernel::Portable]
+    let f32_kernels = kernels::f32_kernels("zero_alloc")
+        .into_iter()
         .map(|k| (format!("f32 {}", k.name()), Precision::F32, Some(k), None));
-    let bf16_kernels = [
-        Bf16Kernel::Amx,
-        Bf16Kernel::Avx512Bf16,
-        Bf16Kernel::Portable,
-    ]
+    let bf16_kernels = kernels::bf16_kernels(
+        "zero_alloc",
+        &[
+            Bf16Kernel::Amx,
+            Bf16Kernel::Avx512Bf16,
+            Bf16Kernel::Portable,
+        ],
+    )
+    .into_iter()
     .map(|k| (format!("bf16 {}", k.name()), Precision::Bf16, None, Some(k)));
     for (kernel, precision, f32_kernel, bf16_kernel) in f32_kernels.into_iter().chain(bf16_kernels)
     {
