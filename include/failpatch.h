@@ -15,6 +15,32 @@
 #include <stdint.h>
 
 /**
+ * `fp_patcher_options::precision`: f32 expert GEMMs (the default).
+ */
+#define FP_PRECISION_F32 0
+
+/**
+ * `fp_patcher_options::precision`: bf16 expert GEMMs (bf16 weights and activations,
+ * f32 accumulation; AMX-BF16 or AVX512-BF16 where the CPU has it).
+ */
+#define FP_PRECISION_BF16 1
+
+/**
+ * `fp_patcher_options::route_mode`: the router's Top-1 choice (FailPatch inference).
+ */
+#define FP_ROUTE_TOP1 0
+
+/**
+ * `fp_patcher_options::route_mode`: always the Null route (the base policy).
+ */
+#define FP_ROUTE_NULL 1
+
+/**
+ * `fp_patcher_options::route_mode`: always expert `expert` (benchmarks, ablations).
+ */
+#define FP_ROUTE_EXPERT 2
+
+/**
  * Result of every fallible call. Values are stable: they never change meaning, and
  * retired values stay reserved.
  */
@@ -177,6 +203,39 @@ struct fp_reb_dims {
    * A: width of the REB's action_proj; 0 when it has none.
    */
   size_t action_dim;
+};
+
+/**
+ * Options of `fp_patcher_new_with_options`. Start from `fp_patcher_options_default()`,
+ * which fills `struct_size` with the size this header declares: a later library reads
+ * only the fields that size covers, so a program built against this header keeps
+ * working when fields are added at the end.
+ */
+struct fp_patcher_options {
+  /**
+   * `sizeof(fp_patcher_options)` as the caller was compiled (set by the default).
+   */
+  size_t struct_size;
+  /**
+   * Most rows one call may patch (the chunk length H); scratch is sized for it.
+   */
+  size_t max_rows;
+  /**
+   * `FP_PRECISION_F32` or `FP_PRECISION_BF16`.
+   */
+  uint32_t precision;
+  /**
+   * `FP_ROUTE_TOP1`, `FP_ROUTE_NULL` or `FP_ROUTE_EXPERT`.
+   */
+  uint32_t route_mode;
+  /**
+   * The expert (1..=K) of `FP_ROUTE_EXPERT`; ignored otherwise.
+   */
+  uint32_t expert;
+  /**
+   * Clamp each row's `||dZ||` to this (finite, > 0); 0 = no clamp.
+   */
+  float max_patch_norm;
 };
 
 /**
@@ -439,6 +498,21 @@ enum fp_status fp_reb_dims(const struct fp_reb *reb, struct fp_reb_dims *out);
 enum fp_status fp_patcher_new(const struct fp_reb *reb, size_t max_rows, struct fp_patcher **out);
 
 /**
+ * Default patcher options: 50 rows, f32, Top-1 routing, no norm clamp.
+ */
+struct fp_patcher_options fp_patcher_options_default(void);
+
+/**
+ * Creates a patcher for `reb` with `options` (NULL = the defaults). One thread at a
+ * time; free with `fp_patcher_free`. `FP_STATUS_INVALID_ARGUMENT` for 0 rows, an
+ * unknown precision or route mode, an expert outside 1..=K, a negative or non-finite
+ * `max_patch_norm`, or a `struct_size` smaller than this library's.
+ */
+enum fp_status fp_patcher_new_with_options(const struct fp_reb *reb,
+                                           const struct fp_patcher_options *options,
+                                           struct fp_patcher **out);
+
+/**
  * Frees a patcher (NULL is a no-op).
  */
 void fp_patcher_free(struct fp_patcher *patcher);
@@ -671,4 +745,5 @@ typedef struct fp_patch_info fp_patch_info;
 typedef struct fp_tensor fp_tensor;
 typedef struct fp_policy_options fp_policy_options;
 typedef struct fp_controller_options fp_controller_options;
+typedef struct fp_patcher_options fp_patcher_options;
 #endif

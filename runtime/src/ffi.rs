@@ -18,7 +18,9 @@ use crate::status::{load_status, patch_status, policy_status};
 use crate::backend::BackendKind;
 use crate::controller::{Controller, ControllerError, ControllerOptions, TickStatus};
 use crate::policy::{ElemType, Noise, Observation, Policy, PolicyError, TensorData};
-use crate::reb::{PatchError, Patcher, PatcherError, Reb, MAX_ROUTES};
+use crate::reb::{
+    PatchError, Patcher, PatcherError, PatcherOptions, Precision, Reb, RouteMode, MAX_ROUTES,
+};
 use crate::shm::{ActionChunk, ChunkSubscriber, ShmClient, ShmError};
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
@@ -442,6 +444,117 @@ pub unsafe extern "C" fn fp_patcher_new(
                 fp_status::FP_STATUS_OK
             }
             Err(e @ PatcherError::ZeroRows) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
+            Err(e) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
+        }
+    })
+}
+
+/// `fp_patcher_options::precision`: f32 expert GEMMs (the default).
+pub const FP_PRECISION_F32: u32 = 0;
+/// `fp_patcher_options::precision`: bf16 expert GEMMs (bf16 weights and activations,
+/// f32 accumulation; AMX-BF16 or AVX512-BF16 where the CPU has it).
+pub const FP_PRECISION_BF16: u32 = 1;
+/// `fp_patcher_options::route_mode`: the router's Top-1 choice (FailPatch inference).
+pub const FP_ROUTE_TOP1: u32 = 0;
+/// `fp_patcher_options::route_mode`: always the Null route (the base policy).
+pub const FP_ROUTE_NULL: u32 = 1;
+/// `fp_patcher_options::route_mode`: always expert `expert` (benchmarks, ablations).
+pub const FP_ROUTE_EXPERT: u32 = 2;
+
+/// Options of `fp_patcher_new_with_options`. Start from `fp_patcher_options_default()`,
+/// which fills `struct_size` with the size this header declares: a later library reads
+/// only the fields that size covers, so a program built against this header keeps
+/// working when fields are added at the end.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct fp_patcher_options {
+    /// `sizeof(fp_patcher_options)` as the caller was compiled (set by the default).
+    pub struct_size: usize,
+    /// Most rows one call may patch (the chunk length H); scratch is sized for it.
+    pub max_rows: usize,
+    /// `FP_PRECISION_F32` or `FP_PRECISION_BF16`.
+    pub precision: u32,
+    /// `FP_ROUTE_TOP1`, `FP_ROUTE_NULL` or `FP_ROUTE_EXPERT`.
+    pub route_mode: u32,
+    /// The expert (1..=K) of `FP_ROUTE_EXPERT`; ignored otherwise.
+    pub expert: u32,
+    /// Clamp each row's `||dZ||` to this (finite, > 0); 0 = no clamp.
+    pub max_patch_norm: f32,
+}
+
+/// Default patcher options: 50 rows, f32, Top-1 routing, no norm clamp.
+#[no_mangle]
+pub extern "C" fn fp_patcher_options_default() -> fp_patcher_options {
+    fp_patcher_options {
+        struct_size: std::mem::size_of::<fp_patcher_options>(),
+        max_rows: 50,
+        precision: FP_PRECISION_F32,
+        route_mode: FP_ROUTE_TOP1,
+        expert: 0,
+        max_patch_norm: 0.0,
+    }
+}
+
+/// The Rust options of C options, checked.
+fn patcher_options(o: &fp_patcher_options) -> Result<PatcherOptions, fp_status> {
+    let invalid = |m: String| Err(fail(fp_status::FP_STATUS_INVALID_ARGUMENT, m));
+    if o.struct_size < std::mem::size_of::<fp_patcher_options>() {
+        return invalid(format!(
+            "options.struct_size is {}, this library's fp_patcher_options has {} bytes: start from fp_patcher_options_default()",
+            o.struct_size,
+            std::mem::size_of::<fp_patcher_options>()
+        ));
+    }
+    let precision = match o.precision {
+        FP_PRECISION_F32 => Precision::F32,
+        FP_PRECISION_BF16 => Precision::Bf16,
+        p => {
+            return invalid(format!(
+                "options.precision {p} is neither FP_PRECISION_F32 nor FP_PRECISION_BF16"
+            ))
+        }
+    };
+    let route_mode = match o.route_mode {
+        FP_ROUTE_TOP1 => RouteMode::Top1,
+        FP_ROUTE_NULL => RouteMode::Null,
+        FP_ROUTE_EXPERT => RouteMode::Expert(o.expert),
+        m => return invalid(format!("options.route_mode {m} is not an FP_ROUTE_* value")),
+    };
+    let max_patch_norm = (o.max_patch_norm != 0.0).then_some(o.max_patch_norm);
+    Ok(PatcherOptions {
+        max_rows: o.max_rows,
+        max_patch_norm,
+        route_mode,
+        precision,
+    })
+}
+
+/// Creates a patcher for `reb` with `options` (NULL = the defaults). One thread at a
+/// time; free with `fp_patcher_free`. `FP_STATUS_INVALID_ARGUMENT` for 0 rows, an
+/// unknown precision or route mode, an expert outside 1..=K, a negative or non-finite
+/// `max_patch_norm`, or a `struct_size` smaller than this library's.
+#[no_mangle]
+pub unsafe extern "C" fn fp_patcher_new_with_options(
+    reb: *const fp_reb,
+    options: *const fp_patcher_options,
+    out: *mut *mut fp_patcher,
+) -> fp_status {
+    ffi!({
+        let reb = need!(reb, "reb");
+        let out = need_mut!(out, "out");
+        // SAFETY: NULL or a valid fp_patcher_options (the caller's guarantee).
+        let o = unsafe { options.as_ref() }
+            .copied()
+            .unwrap_or_else(|| fp_patcher_options_default());
+        let options = match patcher_options(&o) {
+            Ok(options) => options,
+            Err(status) => return status,
+        };
+        match Patcher::with_options(reb.reb.clone(), options) {
+            Ok(patcher) => {
+                *out = Box::into_raw(Box::new(fp_patcher { patcher }));
+                fp_status::FP_STATUS_OK
+            }
             Err(e) => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
         }
     })

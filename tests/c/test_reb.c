@@ -1,5 +1,5 @@
 /* C11 test of the REB half of the C ABI (contract 4): version, last error, fp_reb_*,
- * fp_patcher_*, NULL/size/NaN checks with untouched outputs, the identity of a zero-down
+ * fp_patcher_* (with and without options), NULL/size/NaN checks with untouched outputs, the identity of a zero-down
  * REB, agreement with `failpatch patch`, fp_*_free(NULL), and two threads sharing one REB.
  *
  * usage: test_reb REB ZERO_REB GARBAGE WORKDIR CLI VERSION
@@ -316,6 +316,125 @@ static void test_agrees_with_cli(fp_reb *reb, const char *reb_path, const char *
          o.info.route, worst, moved);
 }
 
+/* fp_patcher_new_with_options: the defaults, bf16 (dZ against f32's), forced routes, the
+ * norm clamp, and every invalid option refused with nothing created. */
+static void test_patcher_options(fp_reb *reb, const outputs *expected) {
+  float hidden[ROWS * D];
+  fill_hidden(hidden, ROWS * D);
+  fp_patcher_options opt = fp_patcher_options_default();
+  CHECK(opt.struct_size == sizeof opt, "struct_size %zu, sizeof %zu", opt.struct_size, sizeof opt);
+  CHECK(opt.max_rows == 50 && opt.precision == FP_PRECISION_F32 &&
+            opt.route_mode == FP_ROUTE_TOP1 && opt.max_patch_norm == 0.0f,
+        "unexpected defaults");
+  fp_patcher *p = NULL;
+  outputs o;
+
+  /* The defaults patch exactly as fp_patcher_new does. */
+  opt.max_rows = ROWS;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
+  poison(&o);
+  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
+               FP_STATUS_OK);
+  CHECK(memcmp(o.action, expected->action, sizeof o.action) == 0 &&
+            memcmp(o.hidden, expected->hidden, sizeof o.hidden) == 0,
+        "default options patch differently from fp_patcher_new");
+  fp_patcher_free(p);
+
+  /* bf16: the same route, and dZ = Z' - Z within 1e-2 of f32's (relative). */
+  opt.precision = FP_PRECISION_BF16;
+  p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
+  poison(&o);
+  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
+               FP_STATUS_OK);
+  fp_patcher_free(p);
+  double num = 0, den = 0;
+  for (int i = 0; i < ROWS * D; i++) {
+    const double dz32 = expected->hidden[i] - hidden[i], dz16 = o.hidden[i] - hidden[i];
+    num += (dz16 - dz32) * (dz16 - dz32);
+    den += dz32 * dz32;
+  }
+  CHECK(o.info.route == expected->info.route, "bf16 route %u, f32 route %u", o.info.route,
+        expected->info.route);
+  CHECK(den > 0 && sqrt(num / den) < 1e-2, "bf16 dZ is %g (relative) off f32's", sqrt(num / den));
+
+  /* Forced routes: Null leaves Z as it is; an expert is taken whatever the router says. */
+  opt = fp_patcher_options_default();
+  opt.max_rows = ROWS;
+  opt.route_mode = FP_ROUTE_NULL;
+  p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
+  poison(&o);
+  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
+               FP_STATUS_OK);
+  fp_patcher_free(p);
+  CHECK(o.info.route == 0, "forced Null took route %u", o.info.route);
+  CHECK(memcmp(o.hidden, hidden, sizeof hidden) == 0, "the Null route changed Z");
+  opt.route_mode = FP_ROUTE_EXPERT;
+  opt.expert = K;
+  p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
+  poison(&o);
+  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
+               FP_STATUS_OK);
+  fp_patcher_free(p);
+  CHECK(o.info.route == K, "forced expert %d took route %u", K, o.info.route);
+
+  /* The norm clamp: no row moves by more than max_patch_norm. */
+  opt = fp_patcher_options_default();
+  opt.max_rows = ROWS;
+  opt.max_patch_norm = 1e-3f;
+  p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
+  poison(&o);
+  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
+               FP_STATUS_OK);
+  fp_patcher_free(p);
+  for (int r = 0; r < ROWS; r++) {
+    double n2 = 0;
+    for (int j = 0; j < D; j++) {
+      const double dz = o.hidden[r * D + j] - hidden[r * D + j];
+      n2 += dz * dz;
+    }
+    CHECK(sqrt(n2) <= 1e-3 * (1 + 1e-3), "row %d moved by %g > max_patch_norm", r, sqrt(n2));
+  }
+
+  /* NULL options are the defaults; invalid options create nothing. */
+  p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, NULL, &p), FP_STATUS_OK);
+  CHECK(p != NULL, "NULL options: no patcher");
+  fp_patcher_free(p);
+  CHECK_STATUS(fp_patcher_new_with_options(NULL, NULL, &p), FP_STATUS_NULL_POINTER);
+  CHECK_STATUS(fp_patcher_new_with_options(reb, NULL, NULL), FP_STATUS_NULL_POINTER);
+  struct {
+    const char *what;
+    fp_patcher_options o;
+  } bad[6];
+  for (int i = 0; i < 6; i++) bad[i].o = fp_patcher_options_default();
+  bad[0].what = "struct_size too small";
+  bad[0].o.struct_size = sizeof(fp_patcher_options) - 1;
+  bad[1].what = "unknown precision";
+  bad[1].o.precision = 7;
+  bad[2].what = "unknown route mode";
+  bad[2].o.route_mode = 9;
+  bad[3].what = "expert out of range";
+  bad[3].o.route_mode = FP_ROUTE_EXPERT;
+  bad[3].o.expert = K + 1;
+  bad[4].what = "negative max_patch_norm";
+  bad[4].o.max_patch_norm = -1.0f;
+  bad[5].what = "0 rows";
+  bad[5].o.max_rows = 0;
+  for (int i = 0; i < 6; i++) {
+    p = NULL;
+    CHECK_STATUS(fp_patcher_new_with_options(reb, &bad[i].o, &p), FP_STATUS_INVALID_ARGUMENT);
+    CHECK(p == NULL, "%s: a patcher was created", bad[i].what);
+    CHECK(fp_last_error()[0] != '\0', "%s: no message", bad[i].what);
+  }
+  printf("test_reb: fp_patcher_new_with_options: defaults == fp_patcher_new, bf16 dZ %.2e off f32, "
+         "forced routes, norm clamp, 6 invalid options refused\n",
+         sqrt(num / den));
+}
+
 /* Patchers outlive the REB handle they were created from. */
 static void test_patcher_outlives_reb(const char *reb_path, const outputs *expected) {
   fp_reb *reb = NULL;
@@ -432,6 +551,7 @@ int main(int argc, char **argv) {
   /* Give the main thread its own last error so the thread test can see isolation. */
   CHECK_STATUS(fp_reb_dims(reb, NULL), FP_STATUS_NULL_POINTER);
   test_threads(reb, &expected);
+  test_patcher_options(reb, &expected);
   test_patcher_outlives_reb(reb_path, &expected);
   fp_reb_free(reb);
 
