@@ -1237,15 +1237,7 @@ pub unsafe extern "C" fn fp_shm_client_loan(
         let c = need_mut!(client, "client");
         let z_out = need_mut!(z_out, "z_out");
         c.loaned_rows = 0;
-        if rows == 0 || rows > c.max_rows {
-            return fail(
-                fp_status::FP_STATUS_INVALID_ARGUMENT,
-                format!(
-                    "rows = {rows} is outside 1..={} (the client's max_rows)",
-                    c.max_rows
-                ),
-            );
-        }
+        // ShmClient::loan checks rows (1..=max_rows: INVALID_ARGUMENT).
         match c.client.loan(rows) {
             Ok(z) => {
                 *z_out = z.as_mut_ptr().cast();

@@ -318,6 +318,17 @@ static void test_agrees_with_cli(fp_reb *reb, const char *reb_path, const char *
 
 /* fp_patcher_new_with_options: the defaults, bf16 (dZ against f32's), forced routes, the
  * norm clamp, and every invalid option refused with nothing created. */
+/* Patches `hidden` into `o` (poisoned first) with a patcher made from `opt`, then frees it. */
+static void patch_with(fp_reb *reb, const fp_patcher_options *opt, const float *hidden,
+                       outputs *o) {
+  fp_patcher *p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, opt, &p), FP_STATUS_OK);
+  poison(o);
+  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o->action, ROWS * A, o->hidden, ROWS * D, &o->info),
+               FP_STATUS_OK);
+  fp_patcher_free(p);
+}
+
 static void test_patcher_options(fp_reb *reb, const outputs *expected) {
   float hidden[ROWS * D];
   fill_hidden(hidden, ROWS * D);
@@ -331,23 +342,14 @@ static void test_patcher_options(fp_reb *reb, const outputs *expected) {
 
   /* The defaults patch exactly as fp_patcher_new does. */
   opt.max_rows = ROWS;
-  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
-  poison(&o);
-  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
-               FP_STATUS_OK);
+  patch_with(reb, &opt, hidden, &o);
   CHECK(memcmp(o.action, expected->action, sizeof o.action) == 0 &&
             memcmp(o.hidden, expected->hidden, sizeof o.hidden) == 0,
         "default options patch differently from fp_patcher_new");
-  fp_patcher_free(p);
 
   /* bf16: the same route, and dZ = Z' - Z within 1e-2 of f32's (relative). */
   opt.precision = FP_PRECISION_BF16;
-  p = NULL;
-  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
-  poison(&o);
-  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
-               FP_STATUS_OK);
-  fp_patcher_free(p);
+  patch_with(reb, &opt, hidden, &o);
   double num = 0, den = 0;
   for (int i = 0; i < ROWS * D; i++) {
     const double dz32 = expected->hidden[i] - hidden[i], dz16 = o.hidden[i] - hidden[i];
@@ -362,34 +364,19 @@ static void test_patcher_options(fp_reb *reb, const outputs *expected) {
   opt = fp_patcher_options_default();
   opt.max_rows = ROWS;
   opt.route_mode = FP_ROUTE_NULL;
-  p = NULL;
-  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
-  poison(&o);
-  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
-               FP_STATUS_OK);
-  fp_patcher_free(p);
+  patch_with(reb, &opt, hidden, &o);
   CHECK(o.info.route == 0, "forced Null took route %u", o.info.route);
   CHECK(memcmp(o.hidden, hidden, sizeof hidden) == 0, "the Null route changed Z");
   opt.route_mode = FP_ROUTE_EXPERT;
   opt.expert = K;
-  p = NULL;
-  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
-  poison(&o);
-  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
-               FP_STATUS_OK);
-  fp_patcher_free(p);
+  patch_with(reb, &opt, hidden, &o);
   CHECK(o.info.route == K, "forced expert %d took route %u", K, o.info.route);
 
   /* The norm clamp: no row moves by more than max_patch_norm. */
   opt = fp_patcher_options_default();
   opt.max_rows = ROWS;
   opt.max_patch_norm = 1e-3f;
-  p = NULL;
-  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
-  poison(&o);
-  CHECK_STATUS(fp_patcher_patch(p, hidden, ROWS, D, o.action, ROWS * A, o.hidden, ROWS * D, &o.info),
-               FP_STATUS_OK);
-  fp_patcher_free(p);
+  patch_with(reb, &opt, hidden, &o);
   for (int r = 0; r < ROWS; r++) {
     double n2 = 0;
     for (int j = 0; j < D; j++) {
