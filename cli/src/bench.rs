@@ -5,7 +5,7 @@
 use super::{load_policy, synthetic_observation, Rng};
 use clap::ValueEnum;
 use failpatch::backend::BackendKind;
-use failpatch::controller::{Controller, ControllerOptions, TickStatus};
+use failpatch::controller::{Controller, ControllerOptions, Lead, TickStatus};
 use failpatch::policy::{Noise, Observation, Policy, TensorData};
 #[cfg(feature = "ort")]
 use failpatch::reb::{export_reb_onnx, onnx_export, RebWeights};
@@ -48,9 +48,10 @@ pub(crate) struct BenchArgs {
     /// controller: steps executed per chunk before replanning (0 = the manifest's n_exec).
     #[arg(long, default_value_t = 25)]
     n_exec: usize,
-    /// controller: ticks before the boundary at which the next inference starts.
-    #[arg(long, default_value_t = ControllerOptions::default().lead)]
-    lead: usize,
+    /// controller: ticks before the boundary at which the next inference starts, or
+    /// "auto" (the controller picks the smallest lead that covers its inference p99.9).
+    #[arg(long, default_value = "5", value_parser = parse_lead)]
+    lead: Lead,
     /// controller: policy backend, "tract", "ort" or "plugin:PATH[?config]".
     #[arg(long, default_value = "tract")]
     backend: String,
@@ -143,7 +144,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
                 "action_dim": dims.action_dim,
                 "ticks": args.ticks,
                 "n_exec": args.n_exec,
-                "lead": args.lead,
+                "lead": lead_name(args.lead),
                 "backend": args.backend,
                 "profile": if cfg!(debug_assertions) { "debug" } else { "release" },
             },
@@ -272,6 +273,25 @@ fn bench_scenarios(
         bench_controller(reb.clone(), args, results)?;
     }
     Ok(())
+}
+
+/// `--lead`: a tick count or "auto".
+fn parse_lead(s: &str) -> Result<Lead, String> {
+    match s {
+        "auto" => Ok(Lead::Auto),
+        n => n
+            .parse()
+            .map(Lead::Ticks)
+            .map_err(|_| format!("{n:?} is neither a tick count nor \"auto\"")),
+    }
+}
+
+/// `--lead` as given.
+fn lead_name(lead: Lead) -> String {
+    match lead {
+        Lead::Ticks(n) => n.to_string(),
+        Lead::Auto => "auto".into(),
+    }
 }
 
 /// The name clap gives `scenario` on the command line.
@@ -816,7 +836,7 @@ fn bench_controller(reb: Arc<Reb>, args: &BenchArgs, results: &mut Results) -> R
             args.ticks,
             args.ticks as f64 * PERIOD.as_secs_f64(),
             args.n_exec,
-            args.lead
+            lead_name(args.lead)
         );
         let mut samples = Vec::with_capacity(args.ticks);
         let mut lateness = Vec::with_capacity(args.ticks);
@@ -864,7 +884,10 @@ fn bench_controller(reb: Arc<Reb>, args: &BenchArgs, results: &mut Results) -> R
             "ticks": args.ticks,
             "period_us": PERIOD.as_micros() as u64,
             "n_exec": args.n_exec,
-            "lead": args.lead,
+            "lead": lead_name(args.lead),
+            "lead_used": stats.lead,
+            "inference_p999_us": stats.inference_p999.as_secs_f64() * 1e6,
+            "margin_us": stats.margin_ns as f64 / 1e3,
             "worst_tick": worst.0,
             "worst_tick_us": worst.1.as_secs_f64() * 1e6,
             "overruns": overruns,

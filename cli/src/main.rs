@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use failpatch::backend::BackendKind;
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
 use failpatch::reb::{InitOptions, WeightDtype};
+use failpatch::rt::ThreadPlacement;
 use failpatch::shm::{routes_field, ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
 use failpatch::tensor_file::{self, OutTensor};
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
@@ -225,11 +226,7 @@ fn load_policy(dir: &Path, backend: &str) -> Result<Policy, String> {
                     "unknown backend {other:?}: use tract, ort or plugin:PATH[?config]"
                 ));
             };
-            let (path, config) = failpatch::backend::plugin::split_location(location);
-            let export = PolicyExport::load(dir).map_err(|e| e.to_string())?;
-            let backend = failpatch::backend::plugin::load(&export.spec, &path, &config)
-                .map_err(|e| e.to_string())?;
-            Ok(Policy::with_backend(export, Box::new(backend)))
+            Policy::load_plugin(dir, location).map_err(|e| e.to_string())
         }
     }
 }
@@ -321,9 +318,9 @@ fn main() -> ExitCode {
             lock_memory,
         } => sidecar(
             &reb,
-            Placement {
+            ThreadPlacement {
                 cpu,
-                rt_priority,
+                fifo_priority: rt_priority,
                 lock_memory,
             },
             SidecarOptions {
@@ -384,34 +381,14 @@ fn main() -> ExitCode {
     }
 }
 
-/// Where and how the sidecar's serving thread runs (`failpatch::rt`).
-struct Placement {
-    cpu: Option<usize>,
-    rt_priority: Option<i32>,
-    lock_memory: bool,
-}
-
-impl Placement {
-    /// Applies to the calling thread; the first refusal is the error.
-    fn apply(&self) -> Result<(), String> {
-        if let Some(cpu) = self.cpu {
-            failpatch::rt::pin_to_cpu(cpu).map_err(|e| e.to_string())?;
-        }
-        if self.lock_memory {
-            failpatch::rt::lock_memory().map_err(|e| e.to_string())?;
-            failpatch::rt::prefault_stack(256 * 1024);
-        }
-        if let Some(priority) = self.rt_priority {
-            failpatch::rt::set_fifo_priority(priority).map_err(|e| e.to_string())?;
-        }
-        Ok(())
-    }
-}
-
 /// `failpatch sidecar`: serves patches until SIGINT/SIGTERM.
-fn sidecar(reb_path: &Path, placement: Placement, options: SidecarOptions) -> Result<(), String> {
+fn sidecar(
+    reb_path: &Path,
+    placement: ThreadPlacement,
+    options: SidecarOptions,
+) -> Result<(), String> {
     init_logging();
-    placement.apply()?;
+    placement.apply().map_err(|e| e.to_string())?;
     let reb = Arc::new(Reb::load(reb_path).map_err(|e| format!("{}: {e}", reb_path.display()))?);
     let dims = reb.dims();
     let (max_rows, precision) = (options.max_rows, options.precision);

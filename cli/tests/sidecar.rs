@@ -2,7 +2,7 @@
 //! as a child, clients talk to it through shared memory, and processes are killed with
 //! SIGKILL on purpose. Every test uses its own service names (pid + test name).
 
-use failpatch::controller::{Controller, ControllerOptions, TickStatus};
+use failpatch::controller::{Controller, ControllerOptions, Lead, TickStatus};
 use failpatch::policy::Policy;
 use failpatch::reb::InitOptions;
 use failpatch::shm::wire::{PatchRequest, PatchResponse, WIRE_VERSION};
@@ -455,9 +455,10 @@ fn the_controller_publishes_every_chunk_it_produces() {
     let mut subscriber = ChunkSubscriber::open(&name).unwrap();
     let options = ControllerOptions {
         n_exec: 4,
-        lead: 2,
+        lead: Lead::Ticks(2),
         blend: false,
         seed: 5,
+        ..ControllerOptions::default()
     };
     let mut controller =
         Controller::with_chunk_service(policy, None, options, Some(&name)).unwrap();

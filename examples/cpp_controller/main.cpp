@@ -237,6 +237,8 @@ int run(int argc, char **argv) {
       if (status != FP_TICK_NOT_READY) robot.step(action.data(), 0.02);
 
       struct fp_controller_stats stats;
+      std::memset(&stats, 0, sizeof stats);
+      stats.struct_size = sizeof stats;
       FP(fp_controller_stats(controller, &stats));
       if (stats.chunks != chunks_seen) {
         chunks_seen = stats.chunks;
@@ -261,6 +263,8 @@ int run(int argc, char **argv) {
   }
 
   struct fp_controller_stats stats;
+  std::memset(&stats, 0, sizeof stats);
+  stats.struct_size = sizeof stats;
   const fp_status got = fp_controller_stats(controller, &stats);
   fp_controller_free(controller);
   ok(got, "fp_controller_stats");

@@ -9,11 +9,18 @@
 //! than its first executed step); if it is late it keeps executing the current chunk
 //! (the 50-step chunk is the buffer) and counts one deadline miss; if the buffer runs
 //! out it holds the last action and says so in the tick status.
+//!
+//! `lead` can be chosen by the controller ([`Lead::Auto`]): the smallest lead whose
+//! time covers the inference p99.9 seen so far with 20 % headroom, measured against the
+//! caller's tick period. The worker can run pinned, SCHED_FIFO and with locked memory
+//! ([`ControllerOptions::worker`]); its chunk path allocates nothing after the first chunk
+//! ([`Policy::infer_into`] into recycled buffers; the backend's graph calls aside).
 
-use crate::policy::{Noise, Observation, Policy};
+use crate::policy::{Chunk, Noise, Observation, Policy};
 use crate::reb::{Patcher, MAX_ROUTES};
+use crate::rt::{RtError, ThreadPlacement};
 use crate::shm::{routes_field, ChunkPublisher, PublishedChunk, ShmError};
-use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
+use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -23,23 +30,40 @@ pub struct ControllerOptions {
     /// Steps executed before switching to the next chunk (0 = the manifest's `n_exec`).
     pub n_exec: usize,
     /// Ticks before the boundary at which the next inference starts.
-    pub lead: usize,
+    pub lead: Lead,
     /// Average the overlapping actions of the old and new chunk after a switch
     /// (LeRobot's async client does this); off by default.
     pub blend: bool,
     /// Seed of the first chunk's noise (chunk `k` uses `seed + k`).
     pub seed: u64,
+    /// CPU, SCHED_FIFO priority and memory locking of the inference thread, applied by
+    /// the thread when it starts; a refusal fails [`Controller::new`] with
+    /// [`ControllerError::Rt`].
+    pub worker: ThreadPlacement,
 }
 
 impl Default for ControllerOptions {
     fn default() -> Self {
         Self {
             n_exec: 0,
-            lead: 5,
+            lead: Lead::Ticks(5),
             blend: false,
             seed: 0,
+            worker: ThreadPlacement::default(),
         }
     }
+}
+
+/// When the next inference starts, in ticks before the chunk boundary.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Lead {
+    /// A fixed number of ticks (below `n_exec`).
+    Ticks(usize),
+    /// The smallest lead that covers the inference p99.9 seen so far plus 20 %, at the
+    /// measured tick period (plus one tick for the phase of the request); `n_exec - 1`
+    /// until the first chunk and the first two ticks are measured. A smaller lead means
+    /// a fresher observation; [`ControllerStats::margin`] says what it leaves.
+    Auto,
 }
 
 /// What one tick returned.
@@ -68,6 +92,16 @@ pub struct ControllerStats {
     pub errors: u64,
     /// Longest inference (prefix + N steps + patches).
     pub worst_inference: Duration,
+    /// Inference p99.9 so far (from a log-linear histogram, rounded up by at most
+    /// 1/16); zero before the first chunk.
+    pub inference_p999: Duration,
+    /// The lead in use, in ticks.
+    pub lead: usize,
+    /// The measured tick period (a moving average; zero before the second tick).
+    pub tick_period: Duration,
+    /// `lead * tick_period - inference_p999` in nanoseconds: the time left before a
+    /// chunk at p99.9 would miss its boundary (negative: misses are expected).
+    pub margin_ns: i64,
     /// Denoising steps per route (0 = Null) over all chunks.
     pub routes: [u64; MAX_ROUTES],
     /// The routes of the last chunk's denoising steps (first `last_routes_len` valid).
@@ -91,6 +125,15 @@ pub enum ControllerError {
     /// The action-chunk service could not be opened.
     #[error("chunk service: {0}")]
     ChunkService(#[from] crate::shm::ShmError),
+    /// The inference thread's real-time placement was refused.
+    #[error("inference thread: {0}")]
+    Rt(#[from] RtError),
+}
+
+/// Why the worker could not start.
+enum StartError {
+    Rt(RtError),
+    ChunkService(ShmError),
 }
 
 struct Request {
@@ -110,8 +153,69 @@ struct PublishSettings {
 
 struct Reply {
     observation: Observation,
-    result: Result<(Vec<f32>, Vec<u32>), String>,
+    /// The chunk's buffers (returned through `recycle` once switched to).
+    chunk: Chunk,
+    /// Why the inference failed (the chunk's contents are then meaningless).
+    error: Option<String>,
     latency: Duration,
+}
+
+/// Inference latencies in a fixed log-linear histogram (16 sub-buckets per power of two
+/// of microseconds), so the p99.9 is known without allocating.
+struct LatencyHistogram {
+    counts: [u32; Self::BUCKETS],
+    total: u64,
+}
+
+impl LatencyHistogram {
+    const BUCKETS: usize = 512;
+
+    fn new() -> Self {
+        Self {
+            counts: [0; Self::BUCKETS],
+            total: 0,
+        }
+    }
+
+    fn bucket(us: u64) -> usize {
+        if us < 16 {
+            return us as usize;
+        }
+        let msb = 63 - us.leading_zeros() as usize;
+        let sub = ((us >> (msb - 4)) & 15) as usize;
+        ((msb - 3) * 16 + sub).min(Self::BUCKETS - 1)
+    }
+
+    /// The exclusive upper end of a bucket, in microseconds.
+    fn upper_us(bucket: usize) -> u64 {
+        if bucket < 16 {
+            return bucket as u64 + 1;
+        }
+        let (msb, sub) = (bucket / 16 + 3, (bucket % 16) as u64);
+        (17 + sub) << (msb - 4)
+    }
+
+    fn record(&mut self, latency: Duration) {
+        let us = latency.as_micros().min(u64::MAX as u128) as u64;
+        self.counts[Self::bucket(us)] += 1;
+        self.total += 1;
+    }
+
+    /// The upper end of the bucket holding the `q` quantile (zero when empty).
+    fn quantile(&self, q: f64) -> Duration {
+        if self.total == 0 {
+            return Duration::ZERO;
+        }
+        let rank = ((q * self.total as f64).ceil() as u64).clamp(1, self.total);
+        let mut seen = 0u64;
+        for (bucket, &count) in self.counts.iter().enumerate() {
+            seen += u64::from(count);
+            if seen >= rank {
+                return Duration::from_micros(Self::upper_us(bucket));
+            }
+        }
+        Duration::from_micros(Self::upper_us(Self::BUCKETS - 1))
+    }
 }
 
 /// The replanning controller; one thread ticks it (it is `Send`, not shared).
@@ -119,6 +223,7 @@ pub struct Controller {
     horizon: usize,
     robot_dims: usize,
     n_exec: usize,
+    lead_option: Lead,
     lead: usize,
     blend: bool,
     seed: u64,
@@ -127,7 +232,9 @@ pub struct Controller {
     /// Where the next chunk is assembled before the swap.
     scratch: Vec<f32>,
     /// A chunk that arrived before the boundary.
-    pending: Option<Vec<f32>>,
+    pending: Option<Chunk>,
+    latencies: LatencyHistogram,
+    last_tick: Option<Instant>,
     has_current: bool,
     /// Index of the next action in `current`.
     step: usize,
@@ -141,8 +248,8 @@ pub struct Controller {
     free: Vec<Observation>,
     to_worker: Option<SyncSender<Request>>,
     from_worker: Receiver<Reply>,
-    /// Action buffers returned to the worker for reuse.
-    recycle: SyncSender<Vec<f32>>,
+    /// Chunk buffers returned to the worker for reuse.
+    recycle: SyncSender<Chunk>,
     stats: ControllerStats,
     worker: Option<JoinHandle<()>>,
     template: Observation,
@@ -180,26 +287,34 @@ impl Controller {
                 m.horizon
             )));
         }
-        if options.lead >= n_exec {
-            return Err(ControllerError::InvalidOption(format!(
-                "lead {} must be below n_exec {n_exec}",
-                options.lead
-            )));
-        }
+        let lead = match options.lead {
+            Lead::Ticks(lead) if lead >= n_exec => {
+                return Err(ControllerError::InvalidOption(format!(
+                    "lead {lead} must be below n_exec {n_exec}"
+                )))
+            }
+            Lead::Ticks(lead) => lead,
+            Lead::Auto => n_exec - 1,
+        };
         let robot_dims = m.robot_action_dims.len();
         let (to_worker, requests) = mpsc::sync_channel::<Request>(1);
         let (replies, from_worker) = mpsc::sync_channel::<Reply>(1);
-        let (recycle, recycled) = mpsc::sync_channel::<Vec<f32>>(2);
-        let (opened, publisher_opened) = mpsc::sync_channel::<Result<(), ShmError>>(1);
+        let (recycle, recycled) = mpsc::sync_channel::<Chunk>(2);
+        let (opened, worker_started) = mpsc::sync_channel::<Result<(), StartError>>(1);
         let service = chunk_service.map(str::to_string);
         let publish = PublishSettings {
             n_exec: n_exec as u32,
             rows: m.horizon,
             action_dim: robot_dims,
         };
+        let placement = options.worker;
         let worker = std::thread::Builder::new()
             .name("failpatch-inference".into())
             .spawn(move || {
+                if let Err(e) = placement.apply() {
+                    let _ = opened.send(Err(StartError::Rt(e)));
+                    return;
+                }
                 // iceoryx2 ports stay on the thread that created them.
                 let publisher = match service
                     .as_deref()
@@ -208,7 +323,7 @@ impl Controller {
                     None => None,
                     Some(Ok(p)) => Some(p),
                     Some(Err(e)) => {
-                        let _ = opened.send(Err(e));
+                        let _ = opened.send(Err(StartError::ChunkService(e)));
                         return;
                     }
                 };
@@ -218,11 +333,14 @@ impl Controller {
                 )
             })
             .map_err(|e| ControllerError::Thread(e.to_string()))?;
-        match publisher_opened.recv() {
+        match worker_started.recv() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
                 let _ = worker.join();
-                return Err(ControllerError::ChunkService(e));
+                return Err(match e {
+                    StartError::Rt(e) => ControllerError::Rt(e),
+                    StartError::ChunkService(e) => ControllerError::ChunkService(e),
+                });
             }
             Err(_) => {
                 let _ = worker.join();
@@ -240,12 +358,15 @@ impl Controller {
             horizon: m.horizon,
             robot_dims,
             n_exec,
-            lead: options.lead,
+            lead_option: options.lead,
+            lead,
             blend: options.blend,
             seed: options.seed,
             current: vec![0.0; m.horizon * robot_dims],
             scratch: vec![0.0; m.horizon * robot_dims],
             pending: None,
+            latencies: LatencyHistogram::new(),
+            last_tick: None,
             has_current: false,
             step: 0,
             last_action: vec![0.0; robot_dims],
@@ -260,7 +381,10 @@ impl Controller {
             to_worker: Some(to_worker),
             from_worker,
             recycle,
-            stats: ControllerStats::default(),
+            stats: ControllerStats {
+                lead,
+                ..ControllerStats::default()
+            },
             worker: Some(worker),
             template,
         })
@@ -273,7 +397,10 @@ impl Controller {
 
     /// The counters.
     pub fn stats(&self) -> ControllerStats {
-        self.stats
+        let mut stats = self.stats;
+        let covered = stats.tick_period.as_nanos() as i64 * stats.lead as i64;
+        stats.margin_ns = covered - stats.inference_p999.as_nanos() as i64;
+        stats
     }
 
     /// An observation buffer shaped like the manifest's, to fill and push.
@@ -335,44 +462,69 @@ impl Controller {
     }
 
     /// Takes a finished chunk from the worker, if one is there.
-    fn receive(&mut self) -> Option<Vec<f32>> {
-        match self.from_worker.try_recv() {
-            Ok(reply) => {
-                self.free.push(reply.observation);
-                self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
-                match reply.result {
-                    Ok((actions, routes)) => {
-                        for (slot, &r) in self.stats.last_routes.iter_mut().zip(&routes) {
-                            *slot = r as u8;
-                        }
-                        self.stats.last_routes_len = routes.len().min(MAX_ROUTES);
-                        for &r in &routes {
-                            if let Some(c) = self.stats.routes.get_mut(r as usize) {
-                                *c += 1;
-                            }
-                        }
-                        Some(actions)
-                    }
-                    Err(_) => {
-                        // Keep executing what we have; the next tick may request again.
-                        self.stats.errors += 1;
-                        self.requested = false;
-                        None
-                    }
-                }
+    fn receive(&mut self) -> Option<Chunk> {
+        let reply = self.from_worker.try_recv().ok()?;
+        self.free.push(reply.observation);
+        self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
+        self.latencies.record(reply.latency);
+        self.stats.inference_p999 = self.latencies.quantile(0.999);
+        self.update_lead();
+        if reply.error.is_some() {
+            // Keep executing what we have; the next tick may request again.
+            self.stats.errors += 1;
+            self.requested = false;
+            let _ = self.recycle.try_send(reply.chunk);
+            return None;
+        }
+        let routes = &reply.chunk.routes;
+        for (slot, &r) in self.stats.last_routes.iter_mut().zip(routes) {
+            *slot = r as u8;
+        }
+        self.stats.last_routes_len = routes.len().min(MAX_ROUTES);
+        for &r in routes {
+            if let Some(c) = self.stats.routes.get_mut(r as usize) {
+                *c += 1;
             }
-            Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => None,
+        }
+        Some(reply.chunk)
+    }
+
+    /// With [`Lead::Auto`], the smallest lead that covers the inference p99.9 plus 20 %
+    /// at the measured period.
+    fn update_lead(&mut self) {
+        let period = self.stats.tick_period;
+        let p999 = self.stats.inference_p999;
+        if self.lead_option == Lead::Auto && !period.is_zero() && !p999.is_zero() {
+            let needed = p999.as_secs_f64() * 1.2 / period.as_secs_f64();
+            let ticks = needed.ceil() as usize + 1;
+            self.lead = ticks.clamp(1, self.n_exec - 1);
+        }
+        self.stats.lead = self.lead;
+    }
+
+    /// Folds the time since the last tick into the period estimate (a moving average
+    /// over about 16 ticks).
+    fn measure_period(&mut self) {
+        let now = Instant::now();
+        if let Some(last) = self.last_tick.replace(now) {
+            let interval = now.duration_since(last);
+            let period = self.stats.tick_period;
+            self.stats.tick_period = if period.is_zero() {
+                interval
+            } else {
+                (period * 15 + interval) / 16
+            };
         }
     }
 
     /// Switches to `actions`: its first step is executed now (the chunk's steps
     /// 0..n_exec are what the robot executes, as in the paper's deployment loop); with
     /// `blend`, rows that overlap the old chunk's remaining rows are averaged.
-    fn switch(&mut self, actions: Vec<f32>) {
+    fn switch(&mut self, chunk: Chunk) {
         let h = self.horizon;
         let r = self.robot_dims;
         self.requested = false;
-        self.scratch.copy_from_slice(&actions);
+        self.scratch.copy_from_slice(&chunk.actions);
         if self.blend && self.has_current {
             let overlap = h - self.step.min(h);
             for k in 0..overlap {
@@ -387,24 +539,25 @@ impl Controller {
         self.has_current = true;
         self.miss_counted = false;
         self.stats.chunks += 1;
-        let _ = self.recycle.try_send(actions);
+        let _ = self.recycle.try_send(chunk);
     }
 
     /// The next action: writes `robot dims` values into `action` and says where it came
     /// from. Never blocks on inference.
     pub fn tick(&mut self, action: &mut [f32]) -> TickStatus {
         self.stats.ticks += 1;
+        self.measure_period();
         let ready = self.receive();
-        if let Some(actions) = ready {
+        if let Some(chunk) = ready {
             if !self.has_current || self.step >= self.n_exec {
-                self.switch(actions);
+                self.switch(chunk);
             } else {
-                self.pending = Some(actions);
+                self.pending = Some(chunk);
             }
         }
         if self.has_current && self.step >= self.n_exec {
-            if let Some(actions) = self.pending.take() {
-                self.switch(actions);
+            if let Some(chunk) = self.pending.take() {
+                self.switch(chunk);
             } else if !self.miss_counted {
                 self.stats.misses += 1;
                 self.miss_counted = true;
@@ -447,11 +600,14 @@ fn worker_loop(
     mut patcher: Option<Patcher>,
     requests: Receiver<Request>,
     replies: SyncSender<Reply>,
-    recycled: Receiver<Vec<f32>>,
+    recycled: Receiver<Chunk>,
     mut publisher: Option<ChunkPublisher>,
     publish: PublishSettings,
 ) {
     let mut chunk_index = 0u32;
+    // Two chunk buffers circulate (one executing or pending, one being filled): after
+    // they exist, the chunk path allocates nothing (the backend's graph calls aside).
+    let mut spare: Option<Chunk> = None;
     while let Ok(Request {
         observation,
         seed,
@@ -459,36 +615,43 @@ fn worker_loop(
     }) = requests.recv()
     {
         let began = Instant::now();
-        let result = policy
-            .infer(&observation, Noise::Seed(seed), patcher.as_mut())
-            .map(|chunk| {
-                if let Some(publisher) = publisher.as_mut() {
-                    let meta = PublishedChunk {
-                        episode: 0,
-                        chunk: chunk_index,
-                        n_exec: publish.n_exec,
-                        routes: routes_field(&chunk.routes),
-                        t_obs_ns,
-                        t_ready_ns: crate::shm::monotonic_ns(),
-                    };
-                    if let Err(e) = publisher.publish(&meta, &chunk.actions) {
-                        tracing::warn!("could not publish chunk {chunk_index}: {e}");
-                    }
+        let mut chunk = spare
+            .take()
+            .or_else(|| recycled.try_recv().ok())
+            .unwrap_or_else(|| Chunk::for_manifest(policy.manifest()));
+        let result = policy.infer_into(
+            &observation,
+            Noise::Seed(seed),
+            patcher.as_mut(),
+            &mut chunk,
+        );
+        if result.is_ok() {
+            if let Some(publisher) = publisher.as_mut() {
+                let meta = PublishedChunk {
+                    episode: 0,
+                    chunk: chunk_index,
+                    n_exec: publish.n_exec,
+                    routes: routes_field(&chunk.routes),
+                    t_obs_ns,
+                    t_ready_ns: crate::shm::monotonic_ns(),
+                };
+                if let Err(e) = publisher.publish(&meta, &chunk.actions) {
+                    tracing::warn!("could not publish chunk {chunk_index}: {e}");
                 }
-                chunk_index = chunk_index.wrapping_add(1);
-                let mut actions = recycled.try_recv().unwrap_or_default();
-                actions.clear();
-                actions.extend_from_slice(&chunk.actions);
-                (actions, chunk.routes)
-            })
-            .map_err(|e| e.to_string());
+            }
+            chunk_index = chunk_index.wrapping_add(1);
+        }
         let reply = Reply {
             observation,
-            result,
+            chunk,
+            error: result.err().map(|e| e.to_string()),
             latency: began.elapsed(),
         };
         if replies.send(reply).is_err() {
             break;
+        }
+        if spare.is_none() {
+            spare = recycled.try_recv().ok();
         }
     }
 }

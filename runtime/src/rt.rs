@@ -188,44 +188,51 @@ impl DmaLatencyHold {
     }
 }
 
+/// Where and how a hot-path thread runs: the settings above, applied together by the
+/// thread itself when it starts (the sidecar's serving thread, the controller's inference
+/// thread). The default changes nothing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ThreadPlacement {
+    /// Pin to this CPU.
+    pub cpu: Option<usize>,
+    /// Run under SCHED_FIFO at this priority (1..=99).
+    pub fifo_priority: Option<i32>,
+    /// Lock the process's memory ([`lock_memory`]) and prefault this thread's stack.
+    pub lock_memory: bool,
+}
+
+impl ThreadPlacement {
+    /// Applies the settings to the calling thread in the order affinity, memory,
+    /// priority; the first refusal is the error (and the later settings are not tried).
+    pub fn apply(&self) -> Result<(), RtError> {
+        if let Some(cpu) = self.cpu {
+            pin_to_cpu(cpu)?;
+        }
+        if self.lock_memory {
+            lock_memory()?;
+            prefault_stack(256 * 1024);
+        }
+        if let Some(priority) = self.fifo_priority {
+            set_fifo_priority(priority)?;
+        }
+        Ok(())
+    }
+
+    /// Whether any setting is asked for.
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+#[cfg(all(test, target_os = "linux"))]
+#[path = "../tests/common/caps.rs"]
+mod test_caps;
+
 #[cfg(all(test, target_os = "linux"))]
 mod tests {
     use super::*;
 
-    /// Drops `capability` from the calling thread's effective set (capabilities are
-    /// per thread on Linux), as an unprivileged caller would lack it.
-    fn drop_effective_capability(capability: u32) {
-        #[repr(C)]
-        struct Header {
-            version: u32,
-            pid: i32,
-        }
-        #[repr(C)]
-        #[derive(Clone, Copy, Default)]
-        struct Data {
-            effective: u32,
-            permitted: u32,
-            inheritable: u32,
-        }
-        const VERSION_3: u32 = 0x2008_0522;
-        let mut header = Header {
-            version: VERSION_3,
-            pid: 0,
-        };
-        let mut data = [Data::default(); 2];
-        // SAFETY: capget/capset with a v3 header and two data structs, as the ABI requires.
-        unsafe {
-            assert_eq!(
-                libc::syscall(libc::SYS_capget, &mut header, data.as_mut_ptr()),
-                0
-            );
-            data[(capability / 32) as usize].effective &= !(1 << (capability % 32));
-            assert_eq!(
-                libc::syscall(libc::SYS_capset, &mut header, data.as_ptr()),
-                0
-            );
-        }
-    }
+    use super::test_caps::{drop_effective_capability, with_rtprio_limit_zero};
 
     #[test]
     fn fifo_and_affinity_apply_or_name_what_is_missing() {
@@ -249,26 +256,9 @@ mod tests {
         // Without CAP_SYS_NICE and with a RLIMIT_RTPRIO of 0 (the soft limit is lowered
         // for the test and restored), SCHED_FIFO is refused with the capability named.
         std::thread::spawn(|| {
-            let mut limit = libc::rlimit {
-                rlim_cur: 0,
-                rlim_max: 0,
-            };
-            // SAFETY: getrlimit/setrlimit on a valid struct; lowering a soft limit and
-            // raising it back to its old value (at most the hard limit) is always allowed.
-            unsafe {
-                assert_eq!(libc::getrlimit(libc::RLIMIT_RTPRIO, &mut limit), 0);
-                let lowered = libc::rlimit {
-                    rlim_cur: 0,
-                    rlim_max: limit.rlim_max,
-                };
-                assert_eq!(libc::setrlimit(libc::RLIMIT_RTPRIO, &lowered), 0);
-            }
             const CAP_SYS_NICE: u32 = 23;
             drop_effective_capability(CAP_SYS_NICE);
-            let refused = set_fifo_priority(10);
-            // SAFETY: as above.
-            unsafe { libc::setrlimit(libc::RLIMIT_RTPRIO, &limit) };
-            let e = refused.unwrap_err();
+            let e = with_rtprio_limit_zero(|| set_fifo_priority(10)).unwrap_err();
             assert!(matches!(e, RtError::NotPermitted { .. }), "{e}");
             assert!(e.to_string().contains("CAP_SYS_NICE"), "{e}");
         })

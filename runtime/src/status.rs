@@ -5,6 +5,7 @@
 
 use crate::policy::PolicyError;
 use crate::reb::{LoadError, PatchError};
+use crate::rt::RtError;
 
 /// Result of every fallible call. Values are stable: they never change meaning, and
 /// retired values stay reserved.
@@ -33,6 +34,9 @@ pub enum fp_status {
     FP_STATUS_PANIC = 9,
     /// A required component is unavailable (e.g. the ONNX Runtime library).
     FP_STATUS_UNAVAILABLE = 10,
+    /// The OS refused a real-time setting for lack of privilege (the message names the
+    /// capability or limit, e.g. CAP_SYS_NICE for SCHED_FIFO).
+    FP_STATUS_PERMISSION = 11,
 }
 
 impl fp_status {
@@ -52,6 +56,7 @@ impl fp_status {
             FP_STATUS_TIMEOUT,
             FP_STATUS_PANIC,
             FP_STATUS_UNAVAILABLE,
+            FP_STATUS_PERMISSION,
         ]
         .into_iter()
         .find(|s| *s as i32 == code)
@@ -102,6 +107,15 @@ pub(crate) fn policy_status(e: &PolicyError) -> fp_status {
             non_finite: true, ..
         } => fp_status::FP_STATUS_NON_FINITE,
         PolicyError::Patch { source, .. } => patch_status(source),
+        PolicyError::Patcher(_) => fp_status::FP_STATUS_INVALID_ARGUMENT,
         _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
+    }
+}
+
+pub(crate) fn rt_status(e: &RtError) -> fp_status {
+    match e {
+        RtError::NotPermitted { .. } => fp_status::FP_STATUS_PERMISSION,
+        RtError::Invalid(_) => fp_status::FP_STATUS_INVALID_ARGUMENT,
+        RtError::Os { .. } | RtError::Unsupported(_) => fp_status::FP_STATUS_UNAVAILABLE,
     }
 }

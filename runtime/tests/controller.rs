@@ -3,10 +3,15 @@
 //! holds the last action, and the actions are the policy's.
 
 use failpatch::backend::BackendKind;
-use failpatch::controller::{Controller, ControllerOptions, TickStatus};
+use failpatch::controller::ControllerError;
+use failpatch::controller::{Controller, ControllerOptions, Lead, TickStatus};
 use failpatch::policy::{Noise, Policy, TensorData};
+use failpatch::rt::{RtError, ThreadPlacement};
 use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use std::time::{Duration, Instant};
+
+#[path = "common/caps.rs"]
+mod caps;
 
 fn small_policy(dir: &std::path::Path) -> Policy {
     let options = TestPolicyOptions::small();
@@ -36,9 +41,10 @@ fn ticks_follow_the_chunks_and_replan_on_time() {
     let mut reference = Policy::load(dir.path(), BackendKind::Tract).unwrap();
     let options = ControllerOptions {
         n_exec: 4,
-        lead: 3,
+        lead: Lead::Ticks(3),
         blend: false,
         seed: 10,
+        ..ControllerOptions::default()
     };
     let mut controller = Controller::new(policy, None, options).unwrap();
     assert_eq!(controller.action_dim(), 6);
@@ -105,9 +111,10 @@ fn a_late_chunk_is_a_miss_and_an_empty_buffer_holds_the_last_action() {
     // far faster than inference, so the buffer runs out.
     let options = ControllerOptions {
         n_exec: 8,
-        lead: 1,
+        lead: Lead::Ticks(1),
         blend: true,
         seed: 0,
+        ..ControllerOptions::default()
     };
     let mut controller = Controller::new(policy, None, options).unwrap();
     controller.push_observation(fill).unwrap();
@@ -153,8 +160,88 @@ fn options_are_checked() {
     assert!(Controller::new(small_policy(dir.path()), None, bad).is_err());
     let bad = ControllerOptions {
         n_exec: 4,
-        lead: 4,
+        lead: Lead::Ticks(4),
         ..ControllerOptions::default()
     };
     assert!(Controller::new(small_policy(dir.path()), None, bad).is_err());
+}
+
+/// The scheduling policy and real-time priority of this process's thread named `name`
+/// (fields 41 and 40 of /proc/self/task/TID/stat).
+fn thread_scheduling(name: &str) -> Option<(i64, i64)> {
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let path = task.ok()?.path();
+        let comm = std::fs::read_to_string(path.join("comm")).ok()?;
+        if comm.trim_end() != name {
+            continue;
+        }
+        let stat = std::fs::read_to_string(path.join("stat")).ok()?;
+        // Fields after the parenthesised comm, which may hold spaces.
+        let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        // rest[0] is field 3 (state): field n is rest[n - 3].
+        return Some((rest[41 - 3].parse().ok()?, rest[40 - 3].parse().ok()?));
+    }
+    None
+}
+
+#[test]
+fn the_inference_thread_runs_where_and_how_it_is_told_or_says_why_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let placed = ControllerOptions {
+        n_exec: 4,
+        lead: Lead::Auto,
+        worker: ThreadPlacement {
+            cpu: Some(0),
+            fifo_priority: Some(10),
+            lock_memory: false,
+        },
+        ..ControllerOptions::default()
+    };
+    // Refused without CAP_SYS_NICE (and RLIMIT_RTPRIO 0): a typed error naming it.
+    let refused = std::thread::spawn({
+        let policy = small_policy(&dir.path().join("a"));
+        move || {
+            caps::drop_effective_capability(23);
+            caps::with_rtprio_limit_zero(|| Controller::new(policy, None, placed).err())
+        }
+    })
+    .join()
+    .unwrap();
+    match refused {
+        Some(ControllerError::Rt(e @ RtError::NotPermitted { .. })) => {
+            assert!(e.to_string().contains("CAP_SYS_NICE"), "{e}")
+        }
+        other => panic!("expected a refusal naming CAP_SYS_NICE, got {other:?}"),
+    }
+    // With the capability (root here): the worker runs SCHED_FIFO at 10, and the auto
+    // lead stays in 1..n_exec.
+    let mut controller = match Controller::new(small_policy(&dir.path().join("b")), None, placed) {
+        Ok(c) => c,
+        Err(ControllerError::Rt(e @ RtError::NotPermitted { .. })) => {
+            panic!("SCHED_FIFO needs CAP_SYS_NICE, which this test run lacks: {e}")
+        }
+        Err(e) => panic!("{e}"),
+    };
+    const SCHED_FIFO: i64 = 1;
+    assert_eq!(
+        thread_scheduling("failpatch-infer"),
+        Some((SCHED_FIFO, 10)),
+        "the inference thread's (policy, priority)"
+    );
+    let mut action = [0.0f32; 6];
+    controller.push_observation(fill).unwrap();
+    let started = Instant::now();
+    while controller.stats().chunks < 4 {
+        controller.push_observation(fill).unwrap();
+        controller.tick(&mut action);
+        std::thread::sleep(Duration::from_millis(1));
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "{:?}",
+            controller.stats()
+        );
+    }
+    let stats = controller.stats();
+    assert!((1..4).contains(&stats.lead), "auto lead {}", stats.lead);
+    assert!(!stats.inference_p999.is_zero() && !stats.tick_period.is_zero());
 }

@@ -1,4 +1,4 @@
-//! `include/failpatch.h` is what cbindgen generates from `runtime/src/ffi.rs`: changing
+//! `include/failpatch.h` is what cbindgen generates from `runtime/src/ffi/`: changing
 //! a public C signature without regenerating the checked-in header fails this test.
 //! Regenerate with `FAILPATCH_BLESS=1 cargo test -p failpatch --test header`.
 
@@ -11,7 +11,8 @@ fn the_checked_in_header_matches_a_fresh_generation() {
         cbindgen::Config::from_file(crate_dir.join("cbindgen.toml")).expect("cbindgen.toml");
     let bindings = cbindgen::Builder::new()
         .with_config(config)
-        .with_src(crate_dir.join("src/ffi.rs"))
+        .with_src(crate_dir.join("src/ffi/mod.rs"))
+        // cbindgen follows mod.rs into reb.rs, policy.rs, controller.rs and shm.rs.
         .with_src(crate_dir.join("src/status.rs"))
         .generate()
         .expect("cbindgen generates the header");
@@ -29,7 +30,9 @@ fn the_checked_in_header_matches_a_fresh_generation() {
     let text = String::from_utf8(fresh).unwrap();
     for symbol in [
         "fp_version",
+        "fp_abi_version",
         "fp_last_error",
+        "fp_reb_info",
         "fp_reb_load",
         "fp_reb_free",
         "fp_reb_dims",

@@ -12,15 +12,13 @@ mod bins;
 
 use failpatch::backend::plugin::{self, PluginBackend, PluginLibrary};
 use failpatch::backend::{BackendError, BackendKind, BackendSpec, PolicyBackend};
-use failpatch::onnx_proto;
 use failpatch::policy::{Chunk, Noise, Observation, Policy, PolicyError, PolicyExport, TensorData};
+use failpatch_testkit::analytic::{self, analytic_config, write_analytic_policy, SplitMix, A};
 use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use safetensors::tensor::{Dtype, TensorView};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
-use tract_onnx::pb::{tensor_proto::DataType, AttributeProto, GraphProto, NodeProto};
 
 /// Agreement with the in-process (tract) result, absolute, on normalised actions and Z.
 const TOLERANCE: f32 = 1e-4;
@@ -32,26 +30,9 @@ fn root() -> PathBuf {
 // ---------------------------------------------------------------------------------------
 // Building the plugins
 
-/// Compiles `source` into a shared library with gcc; panics with gcc's output on failure.
+/// Compiles `source` into a shared library with gcc.
 fn gcc(source: &str, defines: &[&str], out: &Path) {
-    let output = Command::new("gcc")
-        .args([
-            "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC",
-        ])
-        .args(defines)
-        .arg("-I")
-        .arg(root().join("include"))
-        .arg(root().join(source))
-        .arg("-o")
-        .arg(out)
-        .arg("-lm")
-        .output()
-        .expect("gcc runs (scripts/test.sh installs it)");
-    assert!(
-        output.status.success(),
-        "gcc {source} {defines:?}:\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    analytic::gcc_plugin(&root(), source, defines, out)
 }
 
 /// The C plugins, compiled once per test process.
@@ -120,141 +101,6 @@ fn ort_plugin() -> PathBuf {
 }
 
 // ---------------------------------------------------------------------------------------
-// The analytic policy as ONNX (the twin of analytic_policy.c)
-
-const SEED: u64 = 3;
-const H: usize = 8;
-const A: usize = 6;
-const D: usize = 64;
-const N: usize = 4;
-const IMAGE: usize = 8;
-const LANG: usize = 5;
-
-/// splitmix64, as in analytic_policy.c.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [-0.5, 0.5), exactly as the C plugin draws it.
-    fn draw(&mut self) -> f32 {
-        ((self.next() >> 40) as f32 / 16_777_216.0 * 2.0 - 1.0) * 0.5
-    }
-
-    fn draws(&mut self, n: usize) -> Vec<f32> {
-        (0..n).map(|_| self.draw()).collect()
-    }
-}
-
-fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
-    onnx_proto::node(format!("{op}_{output}"), op, inputs, &[output], attribute)
-}
-
-/// Writes the analytic policy (prefix `ctx = c + mean(image_0) * k`, step
-/// `Z = tanh(x_t W + t u + ctx)`) with the C plugin's weights for `SEED`.
-fn write_analytic_policy(dir: &Path) {
-    std::fs::create_dir_all(dir).unwrap();
-    let mut rng = SplitMix(SEED);
-    let w = rng.draws(A * D);
-    let u = rng.draws(D);
-    let c = rng.draws(D);
-    let k = rng.draws(D);
-    let prefix = GraphProto {
-        name: "analytic_prefix".into(),
-        node: vec![
-            node(
-                "ReduceMean",
-                &["image_0"],
-                "mean",
-                vec![onnx_proto::attr_int("keepdims", 0)],
-            ),
-            node("Mul", &["mean", "k"], "mk", vec![]),
-            node("Add", &["mk", "c"], "ctx", vec![]),
-        ],
-        initializer: vec![
-            onnx_proto::tensor_f32("k", &[D], k),
-            onnx_proto::tensor_f32("c", &[D], c),
-        ],
-        input: vec![onnx_proto::fixed_value_info(
-            "image_0",
-            DataType::Float,
-            &[1, 3, IMAGE, IMAGE],
-        )],
-        output: vec![onnx_proto::fixed_value_info("ctx", DataType::Float, &[D])],
-        ..Default::default()
-    };
-    let step = GraphProto {
-        name: "analytic_step".into(),
-        node: vec![
-            node("MatMul", &["x_t", "W"], "xw", vec![]),
-            node("Mul", &["timestep", "u"], "tu", vec![]),
-            node("Add", &["xw", "tu"], "pre0", vec![]),
-            node("Add", &["pre0", "ctx"], "pre", vec![]),
-            node("Tanh", &["pre"], "action_hidden", vec![]),
-        ],
-        initializer: vec![
-            onnx_proto::tensor_f32("W", &[A, D], w),
-            onnx_proto::tensor_f32("u", &[D], u),
-        ],
-        input: vec![
-            onnx_proto::fixed_value_info("ctx", DataType::Float, &[D]),
-            onnx_proto::fixed_value_info("x_t", DataType::Float, &[1, H, A]),
-            onnx_proto::fixed_value_info("timestep", DataType::Float, &[1]),
-        ],
-        output: vec![onnx_proto::fixed_value_info(
-            "action_hidden",
-            DataType::Float,
-            &[1, H, D],
-        )],
-        ..Default::default()
-    };
-    std::fs::write(dir.join("prefix.onnx"), onnx_proto::model_bytes(prefix)).unwrap();
-    std::fs::write(dir.join("step.onnx"), onnx_proto::model_bytes(step)).unwrap();
-
-    let mut rng = SplitMix(SEED + 100);
-    let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let (wv, bv) = (bytes(&rng.draws(A * D)), bytes(&rng.draws(A)));
-    let tensors = vec![
-        (
-            "action_proj.weight",
-            TensorView::new(Dtype::F32, vec![A, D], &wv).unwrap(),
-        ),
-        (
-            "action_proj.bias",
-            TensorView::new(Dtype::F32, vec![A], &bv).unwrap(),
-        ),
-    ];
-    safetensors::serialize_to_file(
-        tensors,
-        None::<HashMap<String, String>>,
-        &dir.join("action_proj.safetensors"),
-    )
-    .unwrap();
-    let manifest = serde_json::json!({
-        "format": "failpatch-policy", "version": 1,
-        "horizon": H, "action_dim": A, "hidden_dim": D, "num_steps": N, "n_exec": 4,
-        "prefix": "prefix.onnx", "step": "step.onnx", "hidden_output": "action_hidden",
-        "action_proj": "action_proj.safetensors",
-        "observation": {
-            "image_0": {"shape": [1, 3, IMAGE, IMAGE], "dtype": "f32"},
-            "lang_tokens": {"shape": [1, LANG], "dtype": "i64"},
-        },
-        "norm": {"q01": vec![-1.0; 4], "q99": vec![1.5; 4]},
-        "robot_action_dims": [0, 1, 2, 3, 4],
-    });
-    std::fs::write(dir.join("policy.json"), manifest.to_string()).unwrap();
-}
-
-fn analytic_config() -> String {
-    format!("seed={SEED};horizon={H};action_dim={A};hidden_dim={D}")
-}
-
 /// The small generated pi0.5-shaped test policy (the shapes of tests/controller.rs).
 fn write_small_test_policy(dir: &Path) {
     let options = TestPolicyOptions::small();

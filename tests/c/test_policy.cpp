@@ -17,6 +17,7 @@
 #include <array>
 #include <chrono>
 #include <cmath>
+#include <cstddef>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -395,6 +396,10 @@ void test_controller(const std::string &dir, const std::string &reb_path,
   CHECK(defaults.n_exec == 0 && defaults.lead == 5 && !defaults.blend && defaults.seed == 0 &&
             defaults.backend == FP_BACKEND_TRACT,
         "defaults n_exec %zu lead %zu", defaults.n_exec, defaults.lead);
+  CHECK(defaults.struct_size == sizeof defaults && defaults.patcher == nullptr &&
+            defaults.worker_cpu == -1 && defaults.worker_priority == 0 && !defaults.lock_memory,
+        "defaults struct_size %zu, worker_cpu %d, worker_priority %d", defaults.struct_size,
+        defaults.worker_cpu, defaults.worker_priority);
 
   fp_reb *reb = nullptr, *wrong = nullptr;
   CHECK_STATUS(fp_reb_load(reb_path.c_str(), &reb), FP_STATUS_OK);
@@ -411,9 +416,22 @@ void test_controller(const std::string &dir, const std::string &reb_path,
   bad = defaults;
   bad.n_exec = H + 1;
   CHECK_STATUS(fp_controller_new(dir.c_str(), reb, &bad, &c), FP_STATUS_INVALID_ARGUMENT);
+  bad = defaults;
+  bad.struct_size = offsetof(fp_controller_options, chunk_service);
+  CHECK_STATUS(fp_controller_new(dir.c_str(), reb, &bad, &c), FP_STATUS_INVALID_ARGUMENT);
+  CHECK(std::strstr(fp_last_error(), "struct_size") != nullptr, "message %s", fp_last_error());
+  bad = defaults;
+  bad.worker_cpu = -2;
+  CHECK_STATUS(fp_controller_new(dir.c_str(), reb, &bad, &c), FP_STATUS_INVALID_ARGUMENT);
   CHECK(c == sentinel, "controller written on error");
 
+  // A caller compiled before the fields after chunk_service existed: its struct ends at
+  // `patcher`. The bytes past it are garbage (a wild patcher pointer, priority -1): the
+  // library must not read them, and takes their defaults.
   fp_controller_options opt = defaults;
+  opt.struct_size = offsetof(fp_controller_options, patcher);
+  std::memset(reinterpret_cast<char *>(&opt) + opt.struct_size, 0xFF,
+              sizeof opt - opt.struct_size);
   opt.n_exec = 6;
   opt.lead = 3;
   opt.seed = 11;
@@ -484,8 +502,31 @@ void test_controller(const std::string &dir, const std::string &reb_path,
 
   struct fp_controller_stats st;
   std::memset(&st, 0xA5, sizeof st);
+  st.struct_size = 0;
+  CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_INVALID_ARGUMENT);
+  // An older caller's stats (up to last_routes_len): the fields past it stay untouched.
+  st.struct_size = offsetof(fp_controller_stats, inference_p999_ns);
+  CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
+  CHECK(st.struct_size == offsetof(fp_controller_stats, inference_p999_ns),
+        "struct_size rewritten: %zu", st.struct_size);
+  {
+    struct fp_controller_stats poisoned;
+    std::memset(&poisoned, 0xA5, sizeof poisoned);
+    CHECK(st.lead == poisoned.lead && st.margin_ns == poisoned.margin_ns,
+          "fields past an old struct_size were written");
+  }
+  st.struct_size = sizeof st;
   CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
   CHECK_STATUS(fp_controller_stats(c, nullptr), FP_STATUS_NULL_POINTER);
+  CHECK(st.lead == 3, "lead %zu, asked for 3", st.lead);
+  CHECK(st.inference_p999_ns >= st.worst_inference_ns / 2 &&
+            st.inference_p999_ns <= st.worst_inference_ns + st.worst_inference_ns / 8 + 1000,
+        "p99.9 %llu ns vs worst %llu ns", (unsigned long long)st.inference_p999_ns,
+        (unsigned long long)st.worst_inference_ns);
+  CHECK(st.tick_period_ns > 0, "no tick period measured");
+  CHECK(st.margin_ns == int64_t(st.lead * st.tick_period_ns) - int64_t(st.inference_p999_ns),
+        "margin %lld for lead %zu, period %llu, p99.9 %llu", (long long)st.margin_ns, st.lead,
+        (unsigned long long)st.tick_period_ns, (unsigned long long)st.inference_p999_ns);
   const uint64_t ticks = uint64_t(not_ready) + 1 + 100 + 1;  // + the one before any push
   CHECK(st.ticks == ticks, "ticks %llu, expected %llu", (unsigned long long)st.ticks,
         (unsigned long long)ticks);
@@ -517,6 +558,61 @@ void test_controller(const std::string &dir, const std::string &reb_path,
   fp_controller_free(c);
 }
 
+// FP_LEAD_AUTO with a bf16 patcher and a SCHED_FIFO, pinned inference thread: the lead
+// the controller picks is in range, and the options reach the patcher (a bad one fails).
+void test_controller_auto_rt(const std::string &dir, const std::string &reb_path) {
+  fp_reb *reb = nullptr;
+  CHECK_STATUS(fp_reb_load(reb_path.c_str(), &reb), FP_STATUS_OK);
+  if (!reb) return;
+  fp_patcher_options patcher = fp_patcher_options_default();
+  patcher.precision = FP_PRECISION_BF16;
+  fp_controller_options opt = fp_controller_options_default();
+  opt.n_exec = 6;
+  opt.lead = FP_LEAD_AUTO;
+  opt.patcher = &patcher;
+  opt.worker_cpu = 0;
+  opt.worker_priority = 10;
+  fp_patcher_options bad_patcher = patcher;
+  bad_patcher.precision = 7;
+  fp_controller_options bad = opt;
+  bad.patcher = &bad_patcher;
+  fp_controller *c = nullptr;
+  CHECK_STATUS(fp_controller_new(dir.c_str(), reb, &bad, &c), FP_STATUS_INVALID_ARGUMENT);
+  const fp_status status = fp_controller_new(dir.c_str(), reb, &opt, &c);
+  if (status == FP_STATUS_PERMISSION) {
+    // Not root and no CAP_SYS_NICE: the refusal names what is missing.
+    CHECK(std::strstr(fp_last_error(), "CAP_SYS_NICE") != nullptr, "message %s",
+          fp_last_error());
+    std::printf("test_policy: SCHED_FIFO refused here: %s\n", fp_last_error());
+    opt.worker_priority = 0;
+    CHECK_STATUS(fp_controller_new(dir.c_str(), reb, &opt, &c), FP_STATUS_OK);
+  } else {
+    CHECK_STATUS(status, FP_STATUS_OK);
+  }
+  fp_reb_free(reb);  // the controller keeps its own reference
+  if (!c) return;
+  Observation obs;
+  auto inputs = obs.tensors();
+  std::vector<float> action(R, kSentinel);
+  struct fp_controller_stats st;
+  std::memset(&st, 0, sizeof st);
+  st.struct_size = sizeof st;
+  const auto start = std::chrono::steady_clock::now();
+  while (st.chunks < 4 && std::chrono::steady_clock::now() - start < std::chrono::seconds(60)) {
+    fp_tick_status ts;
+    CHECK_STATUS(fp_controller_push_observation(c, inputs.data(), 4), FP_STATUS_OK);
+    CHECK_STATUS(fp_controller_tick(c, action.data(), R, &ts), FP_STATUS_OK);
+    CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
+    std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  }
+  CHECK(st.chunks >= 4, "chunks %llu within 60 s", (unsigned long long)st.chunks);
+  CHECK(st.errors == 0, "errors %llu", (unsigned long long)st.errors);
+  CHECK(st.lead >= 1 && st.lead <= 5, "auto lead %zu outside 1..=n_exec-1", st.lead);
+  std::printf("test_policy: auto lead %zu ticks at %.2f ms, inference p99.9 %.2f ms, margin %.2f ms\n",
+              st.lead, st.tick_period_ns / 1e6, st.inference_p999_ns / 1e6, st.margin_ns / 1e6);
+  fp_controller_free(c);
+}
+
 }  // namespace
 
 int main(int argc, char **argv) {
@@ -529,6 +625,7 @@ int main(int argc, char **argv) {
   test_load_and_dims(dir, workdir);
   test_infer(dir, reb, wrong, workdir, cli);
   test_controller(dir, reb, wrong);
+  test_controller_auto_rt(dir, reb);
   std::printf("test_policy: %d checks, %d failures\n", checks, failures);
   return failures == 0 ? 0 : 1;
 }

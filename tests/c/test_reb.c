@@ -1,5 +1,5 @@
 /* C11 test of the REB half of the C ABI (contract 4): version, last error, fp_reb_*,
- * fp_patcher_* (with and without options), NULL/size/NaN checks with untouched outputs, the identity of a zero-down
+ * ABI version macros, fp_reb_info, fp_patcher_* (with and without options), NULL/size/NaN checks with untouched outputs, the identity of a zero-down
  * REB, agreement with `failpatch patch`, fp_*_free(NULL), and two threads sharing one REB.
  *
  * usage: test_reb REB ZERO_REB GARBAGE WORKDIR CLI VERSION
@@ -10,6 +10,7 @@
  *   CLI       the failpatch binary
  *   VERSION   the expected fp_version()
  * Exit status 0 when every check passed; each failure prints one line. */
+#define _POSIX_C_SOURCE 200809L /* setenv */
 #include "failpatch.h"
 #include "st_mini.h"
 
@@ -69,6 +70,13 @@ static void test_version_and_errors(const char *version) {
         version);
   const char *e = fp_last_error();
   CHECK(e != NULL && e[0] == '\0', "fp_last_error() before any failure: %s", e ? e : "(null)");
+  CHECK(fp_abi_version() == FP_ABI_VERSION, "fp_abi_version() %u, header %u", fp_abi_version(),
+        (unsigned)FP_ABI_VERSION);
+  char macro_version[64];
+  snprintf(macro_version, sizeof macro_version, "%d.%d.%d", FP_VERSION_MAJOR, FP_VERSION_MINOR,
+           FP_VERSION_PATCH);
+  CHECK(v && strcmp(v, macro_version) == 0, "fp_version() %s, macros %s", v ? v : "(null)",
+        macro_version);
 }
 
 static void test_load_errors(const char *workdir, const char *garbage) {
@@ -135,6 +143,7 @@ static void test_null_arguments(fp_reb *reb) {
 
   struct fp_controller_stats stats, stats_ref;
   memset(&stats, 0x5A, sizeof stats);
+  stats.struct_size = sizeof stats;
   memcpy(&stats_ref, &stats, sizeof stats);
   CHECK_STATUS(fp_controller_stats(NULL, &stats), FP_STATUS_NULL_POINTER);
   CHECK(memcmp(&stats, &stats_ref, sizeof stats) == 0, "stats written for NULL");
@@ -160,6 +169,56 @@ static void test_dims(fp_reb *reb) {
   CHECK(d.expert_dim == DE, "expert_dim %zu", d.expert_dim);
   CHECK(d.num_experts == K, "num_experts %zu", d.num_experts);
   CHECK(d.action_dim == A, "action_dim %zu", d.action_dim);
+}
+
+/* fp_reb_info: the dims, the stored dtype, action_proj, the kernels; struct_size checked. */
+static int one_of(const char *s, const char *const *names, int n) {
+  for (int i = 0; s && i < n; i++)
+    if (strcmp(s, names[i]) == 0) return 1;
+  return 0;
+}
+
+static void test_info(fp_reb *reb, const char *reb_path) {
+  static const char *const f32_kernels[] = {"avx512f", "avx2-fma", "portable"};
+  static const char *const bf16_kernels[] = {"amx-bf16", "avx512bf16", "bf16-portable"};
+  struct fp_reb_info info, ref;
+  memset(&info, 0x5A, sizeof info);
+  info.struct_size = sizeof info;
+  CHECK_STATUS(fp_reb_info(reb, &info), FP_STATUS_OK);
+  CHECK(info.struct_size == sizeof info, "struct_size changed to %zu", info.struct_size);
+  CHECK(info.dims.hidden_dim == D && info.dims.expert_dim == DE && info.dims.num_experts == K &&
+            info.dims.action_dim == A,
+        "dims %zu %zu %zu %zu", info.dims.hidden_dim, info.dims.expert_dim,
+        info.dims.num_experts, info.dims.action_dim);
+  CHECK(info.stored_dtype == FP_DTYPE_F32, "stored dtype %d", (int)info.stored_dtype);
+  CHECK(info.has_action_proj, "the test REB carries action_proj");
+  CHECK(one_of(info.kernel, f32_kernels, 3), "kernel %s", info.kernel ? info.kernel : "(null)");
+  CHECK(one_of(info.bf16_kernel, bf16_kernels, 3), "bf16 kernel %s",
+        info.bf16_kernel ? info.bf16_kernel : "(null)");
+  printf("test_reb: kernels %s, %s\n", info.kernel, info.bf16_kernel);
+  /* The names are the kernels chosen at load: FAILPATCH_KERNEL=portable forces both. */
+  fp_reb *portable = NULL;
+  setenv("FAILPATCH_KERNEL", "portable", 1);
+  CHECK_STATUS(fp_reb_load(reb_path, &portable), FP_STATUS_OK);
+  unsetenv("FAILPATCH_KERNEL");
+  struct fp_reb_info forced;
+  memset(&forced, 0, sizeof forced);
+  forced.struct_size = sizeof forced;
+  CHECK_STATUS(fp_reb_info(portable, &forced), FP_STATUS_OK);
+  CHECK(forced.kernel && strcmp(forced.kernel, "portable") == 0, "forced kernel %s",
+        forced.kernel ? forced.kernel : "(null)");
+  CHECK(forced.bf16_kernel && strcmp(forced.bf16_kernel, "bf16-portable") == 0,
+        "forced bf16 kernel %s", forced.bf16_kernel ? forced.bf16_kernel : "(null)");
+  fp_reb_free(portable);
+  /* A struct_size below the first fp_reb_info: refused, nothing written. */
+  memset(&info, 0x5A, sizeof info);
+  info.struct_size = sizeof info - 1;
+  memcpy(&ref, &info, sizeof ref);
+  CHECK_STATUS(fp_reb_info(reb, &info), FP_STATUS_INVALID_ARGUMENT);
+  CHECK(memcmp(&info, &ref, sizeof info) == 0, "info written for a short struct_size");
+  CHECK(strstr(fp_last_error(), "struct_size") != NULL, "message %s", fp_last_error());
+  CHECK_STATUS(fp_reb_info(NULL, &info), FP_STATUS_NULL_POINTER);
+  CHECK_STATUS(fp_reb_info(reb, NULL), FP_STATUS_NULL_POINTER);
 }
 
 static void test_patch_errors(fp_reb *reb) {
@@ -519,6 +578,7 @@ int main(int argc, char **argv) {
   }
   test_null_arguments(reb);
   test_dims(reb);
+  test_info(reb, reb_path);
   test_patch_errors(reb);
   test_zero_down_identity(zero_path);
   test_agrees_with_cli(reb, reb_path, workdir, cli);

@@ -620,6 +620,8 @@ void test_chunks(const std::string &service, const std::string &policy_dir,
   CHECK(last_seq == 2, "chunks 1 and 2 did not arrive within 60 s (last seq %llu)",
         (unsigned long long)last_seq);
   struct fp_controller_stats st;
+  std::memset(&st, 0, sizeof st);
+  st.struct_size = sizeof st;
   CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
   CHECK(st.errors == 0, "controller errors %llu", (unsigned long long)st.errors);
   std::printf("test_shm: controller published chunks 0..%llu to the subscriber\n",

@@ -15,9 +15,10 @@ pub use crate::export::{Observation, ObservationError, TensorData};
 
 use crate::backend::{self, BackendError, BackendKind, BackendSpec, PolicyBackend, TIMESTEP, X_T};
 use crate::kernels::{Kernel, PackedMatrix};
-use crate::reb::{PatchError, PatchInfo, Patcher, MAX_ROUTES};
+use crate::reb::{PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Reb, MAX_ROUTES};
 use graph::{GraphError, LiftedProjection};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Why a policy could not be loaded or run.
@@ -73,6 +74,9 @@ pub enum PolicyError {
         /// H.
         horizon: usize,
     },
+    /// The patcher options are invalid for the REB.
+    #[error(transparent)]
+    Patcher(#[from] PatcherError),
     /// The observation does not match the manifest.
     #[error(transparent)]
     Observation(#[from] ObservationError),
@@ -124,6 +128,27 @@ pub struct Chunk {
     pub num_routes: usize,
     /// Timings.
     pub timings: ChunkTimings,
+}
+
+impl Chunk {
+    /// An empty chunk with room for one chunk of `manifest`'s policy, for
+    /// [`Policy::infer_into`] to fill without allocating.
+    pub fn for_manifest(manifest: &Manifest) -> Self {
+        let (h, n) = (manifest.horizon, manifest.num_steps);
+        Self {
+            actions: Vec::with_capacity(h * manifest.robot_action_dims.len()),
+            robot_dims: manifest.robot_action_dims.len(),
+            actions_normalized: Vec::with_capacity(h * manifest.action_dim),
+            routes: Vec::with_capacity(n),
+            probs: Vec::with_capacity(n),
+            num_routes: 0,
+            timings: ChunkTimings {
+                steps: Vec::with_capacity(n),
+                patches: Vec::with_capacity(n),
+                ..ChunkTimings::default()
+            },
+        }
+    }
 }
 
 /// Where a chunk's time went.
@@ -336,6 +361,15 @@ impl Policy {
         Ok(Self::with_backend(export, backend))
     }
 
+    /// Loads a policy directory on the plugin backend at `location`, `PATH[?config]`
+    /// (contract 5; the config is passed to the plugin as it is).
+    pub fn load_plugin(dir: &Path, location: &str) -> Result<Self, PolicyError> {
+        let export = PolicyExport::load(dir)?;
+        let (path, config) = backend::plugin::split_location(location);
+        let backend = backend::plugin::load(&export.spec, &path, &config)?;
+        Ok(Self::with_backend(export, Box::new(backend)))
+    }
+
     /// A policy over an already created backend (e.g. a plugin).
     pub fn with_backend(export: PolicyExport, backend: Box<dyn PolicyBackend>) -> Self {
         let m = &export.manifest;
@@ -354,6 +388,23 @@ impl Policy {
         }
     }
 
+    /// A patcher of `reb` for this policy: `options` with room for the horizon's rows
+    /// (`max_rows` is raised to H), checked against the policy's hidden width.
+    pub fn patcher(&self, reb: Arc<Reb>, options: PatcherOptions) -> Result<Patcher, PolicyError> {
+        let (h, d) = (self.manifest.horizon, self.manifest.hidden_dim);
+        if reb.dims().hidden_dim != d {
+            return Err(PolicyError::RebMismatch {
+                reb: reb.dims().hidden_dim,
+                policy: d,
+            });
+        }
+        let options = PatcherOptions {
+            max_rows: options.max_rows.max(h),
+            ..options
+        };
+        Ok(Patcher::with_options(reb, options)?)
+    }
+
     /// The manifest.
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
@@ -370,13 +421,31 @@ impl Policy {
     }
 
     /// Produces one chunk. With `patcher` the REB patches every step (Top-1); without it
-    /// the base policy runs, so both can be compared on the same noise.
+    /// the base policy runs, so both can be compared on the same noise. Allocates the
+    /// chunk; [`Policy::infer_into`] reuses one.
     pub fn infer(
         &mut self,
         observation: &Observation,
         noise: Noise<'_>,
-        mut patcher: Option<&mut Patcher>,
+        patcher: Option<&mut Patcher>,
     ) -> Result<Chunk, PolicyError> {
+        let mut chunk = Chunk::for_manifest(&self.manifest);
+        self.infer_into(observation, noise, patcher, &mut chunk)?;
+        Ok(chunk)
+    }
+
+    /// [`Policy::infer`] into `chunk`, whose buffers are reused: with a chunk from
+    /// [`Chunk::for_manifest`] (or one this policy filled before) the flow loop, the
+    /// patches, the unnormalisation and the timings allocate nothing (the backend's own
+    /// graph calls may: tract and ONNX Runtime allocate tensors, a plugin need not). On
+    /// an error the chunk's contents are unspecified.
+    pub fn infer_into(
+        &mut self,
+        observation: &Observation,
+        noise: Noise<'_>,
+        mut patcher: Option<&mut Patcher>,
+        chunk: &mut Chunk,
+    ) -> Result<(), PolicyError> {
         let started = Instant::now();
         let m = &self.manifest;
         let (h, a, d, n) = (m.horizon, m.action_dim, m.hidden_dim, m.num_steps);
@@ -413,15 +482,17 @@ impl Policy {
             }
         }
 
-        let mut timings = ChunkTimings::default();
+        chunk.routes.clear();
+        chunk.probs.clear();
+        chunk.num_routes = 0;
+        let timings = &mut chunk.timings;
+        timings.steps.clear();
+        timings.patches.clear();
         let began = Instant::now();
         self.backend.run_prefix(observation)?;
         timings.prefix = began.elapsed();
 
         let dt = -1.0 / n as f32;
-        let mut routes = Vec::with_capacity(n);
-        let mut probs = Vec::with_capacity(n);
-        let mut num_routes = 0;
         for i in 0..n {
             let t = 1.0 - i as f32 / n as f32;
             let began = Instant::now();
@@ -435,13 +506,13 @@ impl Policy {
                     let info: PatchInfo = p
                         .patch(&self.hidden, h, d, None, Some(&mut self.patched))
                         .map_err(|source| PolicyError::Patch { step: i, source })?;
-                    routes.push(info.route);
-                    probs.push(info.probs);
-                    num_routes = info.num_routes as usize;
+                    chunk.routes.push(info.route);
+                    chunk.probs.push(info.probs);
+                    chunk.num_routes = info.num_routes as usize;
                     &self.patched
                 }
                 None => {
-                    routes.push(0);
+                    chunk.routes.push(0);
                     &self.hidden
                 }
             };
@@ -454,26 +525,21 @@ impl Policy {
         }
 
         let robot = &m.robot_action_dims;
-        let mut actions = Vec::with_capacity(h * robot.len());
+        chunk.robot_dims = robot.len();
+        chunk.actions.clear();
         for row in self.x.chunks_exact(a) {
             for &j in robot {
                 let x = row[j];
-                actions.push(match (m.q01.get(j), m.q99.get(j)) {
+                chunk.actions.push(match (m.q01.get(j), m.q99.get(j)) {
                     (Some(&lo), Some(&hi)) => (x + 1.0) / 2.0 * (hi - lo + 1e-6) + lo,
                     _ => x,
                 });
             }
         }
-        timings.total = started.elapsed();
-        Ok(Chunk {
-            actions,
-            robot_dims: robot.len(),
-            actions_normalized: self.x.clone(),
-            routes,
-            probs,
-            num_routes,
-            timings,
-        })
+        chunk.actions_normalized.clear();
+        chunk.actions_normalized.extend_from_slice(&self.x);
+        chunk.timings.total = started.elapsed();
+        Ok(())
     }
 
     /// The frozen projection `v = Z W_v^T + b_v` of `z` `[H, d]` into `out` `[H, A]`.

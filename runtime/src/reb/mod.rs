@@ -176,6 +176,20 @@ impl Reb {
         })
     }
 
+    /// The dtype the expert weights are stored in (that of the file's largest tensor;
+    /// every tensor is decoded to f32 at load).
+    pub fn stored_dtype(&self) -> WeightDtype {
+        let largest = self
+            .tensors
+            .iter()
+            .max_by_key(|t| t.shape.iter().product::<usize>());
+        match largest.map(|t| t.dtype.as_str()) {
+            Some("BF16") => WeightDtype::BF16,
+            Some("F16") => WeightDtype::F16,
+            _ => WeightDtype::F32,
+        }
+    }
+
     /// Whether the file carries the frozen projection `W_v` (`action_proj`).
     pub fn has_action_proj(&self) -> bool {
         self.action_proj.is_some()
