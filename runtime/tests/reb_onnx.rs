@@ -1,7 +1,8 @@
 //! The ONNX exports of the REB (`failpatch::reb::onnx_export`), run by ONNX Runtime
 //! through the ort backend's environment, agree with [`Patcher::patch`] on `v`, `Z'`,
 //! the probabilities and the route, for Null-routed and expert-routed hidden states, in
-//! both variants (Top-1 and dense), on small shapes and on the paper's shapes.
+//! every variant (Top-1 branches, Top-1 gather, dense), on small shapes (every route of
+//! the Top-1 branch tree) and on the paper's shapes.
 //!
 //! Without the ONNX Runtime library (no `.venv` wheel, no `ORT_DYLIB_PATH`) the tests
 //! print a skip note, unless `FAILPATCH_REQUIRE_TOOLS=1` makes that a failure.
@@ -104,7 +105,18 @@ fn hidden_states(seed: u64, rows: usize, d: usize) -> Vec<f32> {
 
 /// A REB file's bytes with the given metadata scalars.
 fn reb_bytes(options: &InitOptions, eps: &str, scale: &str) -> Vec<u8> {
-    let tensors = options.tensors().expect("valid shapes");
+    reb_bytes_with(options, eps, scale, |_| {})
+}
+
+/// [`reb_bytes`] with `edit` applied to the tensors first.
+fn reb_bytes_with(
+    options: &InitOptions,
+    eps: &str,
+    scale: &str,
+    edit: impl FnOnce(&mut [failpatch::reb::NamedTensor]),
+) -> Vec<u8> {
+    let mut tensors = options.tensors().expect("valid shapes");
+    edit(&mut tensors);
     let bytes: Vec<Vec<u8>> = tensors
         .iter()
         .map(|t| t.values.iter().flat_map(|v| v.to_le_bytes()).collect())
@@ -148,7 +160,11 @@ fn compare(label: &str, bytes: &[u8], seeds: &[u64]) -> BTreeSet<u32> {
             (z, out)
         })
         .collect();
-    for variant in [OnnxVariant::Top1, OnnxVariant::Dense] {
+    for variant in [
+        OnnxVariant::Top1,
+        OnnxVariant::Top1Gather,
+        OnnxVariant::Dense,
+    ] {
         let model = export_reb_onnx(&weights, variant);
         let mut session = session_from_memory(&model, 1).expect("ONNX Runtime loads the export");
         for ((z, want), seed) in expected.iter().zip(seeds) {
@@ -218,6 +234,30 @@ fn small_exports_match_the_patcher_on_every_route() {
     routes.extend(experts);
     assert!(routes.contains(&0), "routes seen: {routes:?}");
     assert!(routes.len() >= 3, "routes seen: {routes:?}");
+}
+
+#[test]
+fn small_exports_run_the_chosen_expert_on_every_route() {
+    if !ort_available("small_exports_run_the_chosen_expert_on_every_route") {
+        return;
+    }
+    // K = 5: the Top-1 branch tree is unbalanced (1-2 | 3 | 4-5), so every depth is hit.
+    let options = InitOptions {
+        num_experts: 5,
+        ..small(0.0, 5)
+    };
+    for route in 0..=options.num_experts {
+        let bytes = reb_bytes_with(&options, "1e-5", "0.5", |tensors| {
+            let bias = tensors
+                .iter_mut()
+                .find(|t| t.name == "router.proj.bias")
+                .expect("router.proj.bias");
+            bias.values.fill(0.0);
+            bias.values[route] = 50.0;
+        });
+        let seen = compare(&format!("small route {route}"), &bytes, &[0, 1]);
+        assert_eq!(seen, BTreeSet::from([route as u32]));
+    }
 }
 
 #[test]

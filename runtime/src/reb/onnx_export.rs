@@ -1,11 +1,20 @@
 //! ONNX exports of the REB patch (opset 17, f32), as the peer that ONNX Runtime runs in
 //! `failpatch bench` and in the cross-engine tests.
 //!
-//! Both variants compute docs/method.md inference steps 1-5 exactly for every route,
+//! Every variant computes docs/method.md inference steps 1-5 exactly for every route,
 //! including the Null route (route 0): the output of the Null route is `Z` itself.
-//! - [`OnnxVariant::Top1`]: the router, then `If(route > 0)`: the then-branch gathers
-//!   expert `route - 1` from the stacked weights (`[K, d, d_e]`, ...) and applies it; the
-//!   else-branch is `Identity(Z)`. One expert runs per call, none on the Null route.
+//! - [`OnnxVariant::Top1`]: the graph a user would write for a Top-1 runtime. The router,
+//!   then `If(route == 0)`: the then-branch is `Identity(Z)`; the else-branch is a balanced
+//!   tree of nested `If(route < m)` over the experts `1..=K` (depth `ceil(log2 K)`, 3 for
+//!   K = 8), whose leaf `e` is expert `e` alone. Each leaf holds that expert's weights,
+//!   transposed once at export (`[d, d_e]`, `[d, d_e]`, `[d_e, d]`), as its own
+//!   initializers, which its MatMuls use directly: one expert's MatMuls run per call,
+//!   none on the Null route, and no weight is copied.
+//! - [`OnnxVariant::Top1Gather`]: the router, then `If(route > 0)`: the then-branch
+//!   gathers expert `route - 1` from weights stacked `[K, d, d_e]`, ... and applies it (the
+//!   gather copies the chosen expert's weights, 8.6 MB at the paper's shapes, on every
+//!   call); the else-branch is `Identity(Z)`. Kept for comparison (`failpatch bench
+//!   --scenario ort-top1-gather`), not as a peer.
 //! - [`OnnxVariant::Dense`]: what a PyTorch export gives by default: all K experts are
 //!   evaluated (`[K, rows, d_e]`, ...), then the chosen one's `dZ` is gathered and
 //!   `Where(route > 0, Z + s dZ, Z)` selects the result.
@@ -14,6 +23,7 @@
 //! [`OUTPUT_ACTION`] `[rows, A]` (only when the REB carries `action_proj`),
 //! [`OUTPUT_PATCHED`] `[rows, d]`, [`OUTPUT_PROBS`] `[K+1]` and [`OUTPUT_ROUTE`] int64
 //! `[1]` (ArgMax over the probabilities, ties to the lowest index, as the [`Patcher`]).
+//! The residual scale `s` multiplies `dZ` (no node when `s = 1`).
 //!
 //! [`Patcher`]: super::Patcher
 
@@ -45,17 +55,22 @@ const ROWS: &str = "rows";
 /// Which graph to export.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OnnxVariant {
-    /// Router, then an `If` on the route running only the gathered chosen expert.
+    /// Router, then nested `If`s on the route running only the chosen expert, whose
+    /// weights are its branch's own initializers (the ONNX Runtime peer).
     Top1,
+    /// Router, then an `If` on the route running the chosen expert gathered from the
+    /// stacked weights (a copy of its weights per call; for comparison only).
+    Top1Gather,
     /// All K experts evaluated, the chosen one's residual selected afterwards.
     Dense,
 }
 
 impl OnnxVariant {
-    /// A short name for reports (`top1`, `dense`).
+    /// A short name for reports (`top1`, `top1-gather`, `dense`).
     pub fn name(self) -> &'static str {
         match self {
             OnnxVariant::Top1 => "top1",
+            OnnxVariant::Top1Gather => "top1-gather",
             OnnxVariant::Dense => "dense",
         }
     }
@@ -186,9 +201,9 @@ impl RebWeights {
 pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
     let RebDims {
         hidden_dim: d,
-        expert_dim: d_e,
         num_experts: k,
         action_dim: a,
+        ..
     } = weights.dims;
     let routes = k + 1;
     let scale = weights.config.residual_scale;
@@ -262,25 +277,28 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
         ],
     );
     g.node("Reshape", &[OUTPUT_ROUTE, "shape_scalar"], &["r"], vec![]);
-    g.node("Greater", &["r", "zero_i64"], &["is_expert"], vec![]);
-    g.node("Sub", &["r", "one_i64"], &["r_minus_1"], vec![]);
 
-    // Step 4: the experts, stacked `[K, in, out]` for MatMul.
-    let stack = |part: fn(&ExpertWeights) -> &Vec<f32>, rows: usize, cols: usize| {
-        let mut out = Vec::with_capacity(k * rows * cols);
-        for e in &weights.experts {
-            out.extend(transpose(part(e), rows, cols));
-        }
-        out
-    };
-    g.init_f32("experts.gate_t", &[k, d, d_e], stack(|e| &e.gate, d_e, d));
-    g.init_f32("experts.up_t", &[k, d, d_e], stack(|e| &e.up, d_e, d));
-    g.init_f32("experts.down_t", &[k, d_e, d], stack(|e| &e.down, d, d_e));
+    // Step 4: the chosen expert's residual (Z itself on the Null route).
     if scale != 1.0 {
         g.init_f32("residual_scale", &[], vec![scale]);
     }
     match variant {
         OnnxVariant::Top1 => {
+            g.node("Equal", &["r", "zero_i64"], &["is_null"], vec![]);
+            g.node(
+                "If",
+                &["is_null"],
+                &[OUTPUT_PATCHED],
+                vec![
+                    attr_graph("then_branch", null_branch(d)),
+                    attr_graph("else_branch", expert_tree(weights, 1, k)),
+                ],
+            );
+        }
+        OnnxVariant::Top1Gather => {
+            stacked_experts(&mut g, weights);
+            g.node("Greater", &["r", "zero_i64"], &["is_expert"], vec![]);
+            g.node("Sub", &["r", "one_i64"], &["r_minus_1"], vec![]);
             let mut then = Graph::new("expert_branch");
             for (stacked, chosen) in [
                 ("experts.gate_t", "expert.gate_t"),
@@ -301,29 +319,21 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
                 scale,
                 "expert.z_patched",
             );
-            then.graph.output.push(value_info(
-                "expert.z_patched",
-                DataType::Float,
-                &[Dim::Param(ROWS), Dim::Fixed(d)],
-            ));
-            let mut null = Graph::new("null_branch");
-            null.node("Identity", &[INPUT_HIDDEN], &["null.z_patched"], vec![]);
-            null.graph.output.push(value_info(
-                "null.z_patched",
-                DataType::Float,
-                &[Dim::Param(ROWS), Dim::Fixed(d)],
-            ));
+            then.output_rows("expert.z_patched", d);
             g.node(
                 "If",
                 &["is_expert"],
                 &[OUTPUT_PATCHED],
                 vec![
                     attr_graph("then_branch", then.graph),
-                    attr_graph("else_branch", null.graph),
+                    attr_graph("else_branch", null_branch(d)),
                 ],
             );
         }
         OnnxVariant::Dense => {
+            stacked_experts(&mut g, weights);
+            g.node("Greater", &["r", "zero_i64"], &["is_expert"], vec![]);
+            g.node("Sub", &["r", "one_i64"], &["r_minus_1"], vec![]);
             g.node("Max", &["r_minus_1", "zero_i64"], &["expert_index"], vec![]);
             swiglu_all_then_select(&mut g, scale);
             g.node(
@@ -371,6 +381,83 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
         .output
         .push(value_info(OUTPUT_ROUTE, DataType::Int64, &[Dim::Fixed(1)]));
     model_bytes(g.graph)
+}
+
+/// The Null route's branch: `Identity(Z)`.
+fn null_branch(d: usize) -> GraphProto {
+    let mut null = Graph::new("null_branch");
+    null.node("Identity", &[INPUT_HIDDEN], &["null.z_patched"], vec![]);
+    null.output_rows("null.z_patched", d);
+    null.graph
+}
+
+/// The branch that runs expert `r` (the outer scope's route) for `r` in `lo..=hi`: expert
+/// `lo` itself when `lo == hi`, else `If(r < m)` over the halves `lo..m` and `m..=hi`.
+/// Each expert's leaf holds that expert's transposed weights as its own initializers.
+fn expert_tree(weights: &RebWeights, lo: usize, hi: usize) -> GraphProto {
+    let d = weights.dims.hidden_dim;
+    if lo == hi {
+        let d_e = weights.dims.expert_dim;
+        let e = &weights.experts[lo - 1];
+        let prefix = format!("expert{lo}.");
+        let name = |s: &str| format!("{prefix}{s}");
+        let (gate, up, down, out) = (
+            name("gate_t"),
+            name("up_t"),
+            name("down_t"),
+            name("z_patched"),
+        );
+        let mut leaf = Graph::new(&format!("expert_{lo}"));
+        leaf.init_f32(&gate, &[d, d_e], transpose(&e.gate, d_e, d));
+        leaf.init_f32(&up, &[d, d_e], transpose(&e.up, d_e, d));
+        leaf.init_f32(&down, &[d_e, d], transpose(&e.down, d, d_e));
+        let scale = weights.config.residual_scale;
+        swiglu_residual(&mut leaf, [&gate, &up, &down], &prefix, scale, &out);
+        leaf.output_rows(&out, d);
+        return leaf.graph;
+    }
+    let mid = lo + (hi + 1 - lo) / 2;
+    let prefix = format!("experts{lo}_{hi}.");
+    let (split, lower, out) = (
+        format!("{prefix}split"),
+        format!("{prefix}is_lower"),
+        format!("{prefix}z_patched"),
+    );
+    let mut branch = Graph::new(&format!("experts_{lo}_{hi}"));
+    branch.init_i64(&split, &[], &[mid as i64]);
+    branch.node("Less", &["r", &split], &[&lower], vec![]);
+    branch.node(
+        "If",
+        &[&lower],
+        &[&out],
+        vec![
+            attr_graph("then_branch", expert_tree(weights, lo, mid - 1)),
+            attr_graph("else_branch", expert_tree(weights, mid, hi)),
+        ],
+    );
+    branch.output_rows(&out, d);
+    branch.graph
+}
+
+/// The experts' transposed weights stacked `[K, in, out]` for MatMul and Gather, as the
+/// initializers `experts.gate_t`, `experts.up_t` and `experts.down_t`.
+fn stacked_experts(g: &mut Graph, weights: &RebWeights) {
+    let RebDims {
+        hidden_dim: d,
+        expert_dim: d_e,
+        num_experts: k,
+        ..
+    } = weights.dims;
+    let stack = |part: fn(&ExpertWeights) -> &Vec<f32>, rows: usize, cols: usize| {
+        let mut out = Vec::with_capacity(k * rows * cols);
+        for e in &weights.experts {
+            out.extend(transpose(part(e), rows, cols));
+        }
+        out
+    };
+    g.init_f32("experts.gate_t", &[k, d, d_e], stack(|e| &e.gate, d_e, d));
+    g.init_f32("experts.up_t", &[k, d, d_e], stack(|e| &e.up, d_e, d));
+    g.init_f32("experts.down_t", &[k, d_e, d], stack(|e| &e.down, d, d_e));
 }
 
 /// `out = Z + s * W_down^T [SiLU(Z W_gate^T) * (Z W_up^T)]` for one expert whose
@@ -483,7 +570,8 @@ impl Graph {
         outputs: &[&str],
         attribute: Vec<AttributeProto>,
     ) {
-        let name = format!("{op}_{}", self.graph.node.len());
+        // Node names are unique across the model: each graph's name prefixes its nodes'.
+        let name = format!("{}/{op}_{}", self.graph.name, self.graph.node.len());
         self.graph.node.push(crate::onnx_proto::node(
             name, op, inputs, outputs, attribute,
         ));
@@ -495,6 +583,15 @@ impl Graph {
 
     fn init_i64(&mut self, name: &str, dims: &[usize], values: &[i64]) {
         self.graph.initializer.push(tensor_i64(name, dims, values));
+    }
+
+    /// Declares the output `name`, f32 `[rows, d]`.
+    fn output_rows(&mut self, name: &str, d: usize) {
+        self.graph.output.push(value_info(
+            name,
+            DataType::Float,
+            &[Dim::Param(ROWS), Dim::Fixed(d)],
+        ));
     }
 }
 
@@ -519,7 +616,11 @@ mod tests {
     #[test]
     fn exports_decode_with_the_documented_interface() {
         let weights = small();
-        for variant in [OnnxVariant::Top1, OnnxVariant::Dense] {
+        for variant in [
+            OnnxVariant::Top1,
+            OnnxVariant::Top1Gather,
+            OnnxVariant::Dense,
+        ] {
             let model = ModelProto::decode(&export_reb_onnx(&weights, variant)[..]).unwrap();
             assert_eq!(model.opset_import[0].version, ONNX_OPSET);
             let graph = model.graph.unwrap();
@@ -531,8 +632,153 @@ mod tests {
                 [OUTPUT_ACTION, OUTPUT_PATCHED, OUTPUT_PROBS, OUTPUT_ROUTE]
             );
             let ops: Vec<_> = graph.node.iter().map(|n| n.op_type.as_str()).collect();
-            assert_eq!(ops.contains(&"If"), variant == OnnxVariant::Top1);
+            assert_eq!(ops.contains(&"If"), variant != OnnxVariant::Dense);
             assert_eq!(ops.contains(&"Where"), variant == OnnxVariant::Dense);
+        }
+    }
+
+    /// Every graph of `graph` (itself, then its `If` branches, depth first), with its depth.
+    fn graphs(graph: &GraphProto, depth: usize, out: &mut Vec<(usize, GraphProto)>) {
+        out.push((depth, graph.clone()));
+        for node in &graph.node {
+            for attribute in &node.attribute {
+                if let Some(g) = &attribute.g {
+                    graphs(g, depth + 1, out);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn top1_runs_each_expert_from_its_own_branch_initializers() {
+        let options = InitOptions {
+            hidden_dim: 16,
+            expert_dim: 8,
+            num_experts: 8,
+            action_dim: 4,
+            ..InitOptions::default()
+        };
+        let weights = RebWeights::from_safetensors(&options.to_bytes().unwrap()).unwrap();
+        let model = ModelProto::decode(&export_reb_onnx(&weights, OnnxVariant::Top1)[..]).unwrap();
+        let mut all = Vec::new();
+        graphs(&model.graph.unwrap(), 0, &mut all);
+        let ops =
+            |g: &GraphProto| -> Vec<String> { g.node.iter().map(|n| n.op_type.clone()).collect() };
+        // No weight is gathered anywhere; the main graph holds the router and W_v only.
+        assert!(all.iter().all(|(_, g)| !ops(g).contains(&"Gather".into())));
+        let main: Vec<_> = all[0]
+            .1
+            .initializer
+            .iter()
+            .map(|t| t.name.clone())
+            .collect();
+        assert!(main.iter().all(|n| !n.starts_with("expert")), "{main:?}");
+        // One leaf per expert, at depth 1 + ceil(log2 K), with its own three weights
+        // ([d, d_e], [d, d_e], [d_e, d]) feeding its three MatMuls directly.
+        let leaves: Vec<_> = all
+            .iter()
+            .filter(|(depth, g)| *depth > 0 && ops(g).contains(&"MatMul".into()))
+            .collect();
+        assert_eq!(leaves.len(), 8);
+        for (e, (depth, leaf)) in (1..).zip(&leaves) {
+            assert_eq!(*depth, 4, "expert {e}");
+            let names: Vec<_> = leaf.initializer.iter().map(|t| t.name.as_str()).collect();
+            let want = [
+                format!("expert{e}.gate_t"),
+                format!("expert{e}.up_t"),
+                format!("expert{e}.down_t"),
+            ];
+            assert_eq!(names, want, "expert {e}");
+            let dims: Vec<_> = leaf.initializer.iter().map(|t| t.dims.clone()).collect();
+            assert_eq!(dims, [vec![16, 8], vec![16, 8], vec![8, 16]]);
+            let matmul_weights: Vec<_> = leaf
+                .node
+                .iter()
+                .filter(|n| n.op_type == "MatMul")
+                .map(|n| n.input[1].as_str())
+                .collect();
+            assert_eq!(matmul_weights, want, "expert {e}");
+        }
+        // The Null route's branch is the first one: `Identity(Z)` right under the router.
+        let null = &all[1];
+        assert_eq!((null.0, ops(&null.1)), (1, vec!["Identity".to_string()]));
+    }
+
+    #[test]
+    fn tract_runs_every_variant_as_the_patcher_on_every_route() {
+        use crate::reb::{reb_bytes, Rng, WeightDtype};
+        use crate::{Patcher, Reb};
+        use std::sync::Arc;
+        use tract_onnx::prelude::*;
+        let (rows, d, a) = (6, 16, 4);
+        let options = InitOptions {
+            hidden_dim: d,
+            expert_dim: 8,
+            num_experts: 5,
+            action_dim: a,
+            ..InitOptions::default()
+        };
+        for route in 0..=options.num_experts {
+            let mut tensors = options.tensors().unwrap();
+            let bias = tensors
+                .iter_mut()
+                .find(|t| t.name == "router.proj.bias")
+                .unwrap();
+            bias.values.fill(0.0);
+            bias.values[route] = 50.0;
+            let bytes = reb_bytes(&tensors, WeightDtype::F32).unwrap();
+            let mut rng = Rng::new(route as u64);
+            let z: Vec<f32> = (0..rows * d).map(|_| rng.normal()).collect();
+            let mut patcher =
+                Patcher::new(Arc::new(Reb::from_bytes(&bytes).unwrap()), rows).unwrap();
+            let (mut action, mut patched) = (vec![0.0; rows * a], vec![0.0; rows * d]);
+            let info = patcher
+                .patch(&z, rows, d, Some(&mut action), Some(&mut patched))
+                .unwrap();
+            assert_eq!(info.route as usize, route);
+            let weights = RebWeights::from_safetensors(&bytes).unwrap();
+            for variant in [
+                OnnxVariant::Top1,
+                OnnxVariant::Top1Gather,
+                OnnxVariant::Dense,
+            ] {
+                let case = format!("{} route {route}", variant.name());
+                let model = tract_onnx::onnx()
+                    .model_for_read(&mut &export_reb_onnx(&weights, variant)[..])
+                    .and_then(|m| m.with_input_fact(0, f32::fact([rows, d]).into()))
+                    .and_then(|m| m.into_optimized())
+                    .and_then(|m| m.into_runnable())
+                    .unwrap_or_else(|e| panic!("{case}: tract loads the export: {e:?}"));
+                let input = Tensor::from_shape(&[rows, d], &z).unwrap();
+                let out = model.run(tvec!(input.into())).unwrap();
+                let f32s = |i: usize| {
+                    let view = out[i].try_as_plain_ram().unwrap();
+                    view.as_slice::<f32>().unwrap().to_vec()
+                };
+                let close = |got: &[f32], want: &[f32]| {
+                    got.len() == want.len()
+                        && got
+                            .iter()
+                            .zip(want)
+                            .all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + y.abs()))
+                };
+                assert!(close(&f32s(0), &action), "{case}: action");
+                assert!(close(&f32s(1), &patched), "{case}: patched_hidden");
+                assert!(
+                    close(&f32s(2), &info.probs[..=options.num_experts]),
+                    "{case}: probs"
+                );
+                let got_route = out[3]
+                    .try_as_plain_ram()
+                    .unwrap()
+                    .as_slice::<i64>()
+                    .unwrap()
+                    .to_vec();
+                assert_eq!(got_route, [route as i64], "{case}");
+                if route == 0 {
+                    assert_eq!(f32s(1), z, "{case}: the Null route keeps Z");
+                }
+            }
         }
     }
 
