@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 /// Arguments of `failpatch bench`.
 #[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    /// Which scenario to time (`all` runs every one but `controller`).
+    /// Which scenario to time (`all` runs every one but `ort-top1-gather` and `controller`).
     #[arg(long, value_enum, default_value_t = Scenario::All)]
     scenario: Scenario,
     /// Timed iterations per scenario (after warm-up).
@@ -70,9 +70,13 @@ enum Scenario {
     /// `patch-expert` with the expert GEMMs in bf16 (`Precision::Bf16`: bf16 weights and
     /// activations, f32 accumulation; AMX-BF16 or AVX512-BF16 where the CPU has it).
     PatchExpertBf16,
-    /// ONNX Runtime on the Top-1 export (an `If` on the route runs the gathered chosen
-    /// expert), on the Null-routed and expert-routed hidden states, 1 thread and all.
+    /// ONNX Runtime on the Top-1 export (nested `If`s on the route run only the chosen
+    /// expert, from its own weight initializers), on the Null-routed and expert-routed
+    /// hidden states, 1 thread and all.
     OrtTop1,
+    /// `ort-top1` on the gather export (the chosen expert's weights gathered from stacked
+    /// weights, a copy per call), for comparison (not part of `all`).
+    OrtTop1Gather,
     /// ONNX Runtime on the dense export (all K experts evaluated, the chosen one
     /// selected), on the expert-routed hidden states, 1 thread and all.
     OrtDense,
@@ -86,7 +90,8 @@ enum Scenario {
     /// (200 s at the default 10000; not part of `all`): tick latency, worst tick, loop
     /// overruns, chunk misses and holds.
     Controller,
-    /// Every scenario above except `controller` (which takes --ticks / 50 seconds).
+    /// Every scenario above except `ort-top1-gather` and `controller` (which takes
+    /// --ticks / 50 seconds).
     All,
 }
 
@@ -182,8 +187,11 @@ fn bench_scenarios(
     let dims = reb.dims();
     let (rows, d) = (50, dims.hidden_dim);
     let all_threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let wants =
-        |s: Scenario| scenario == s || (scenario == Scenario::All && s != Scenario::Controller);
+    let wants = |s: Scenario| {
+        scenario == s
+            || (scenario == Scenario::All
+                && !matches!(s, Scenario::Controller | Scenario::OrtTop1Gather))
+    };
     if wants(Scenario::PolicyChunk) {
         bench_policy_chunk(reb.clone(), iters.clamp(1, 50), warmup.clamp(1, 5), results)?;
     }
@@ -192,6 +200,7 @@ fn bench_scenarios(
         Scenario::PatchExpert,
         Scenario::PatchExpertBf16,
         Scenario::OrtTop1,
+        Scenario::OrtTop1Gather,
         Scenario::OrtDense,
         Scenario::ShmRoundtrip,
     ];
@@ -204,6 +213,7 @@ fn bench_scenarios(
         let mut peers = Vec::new();
         for (name, variant) in [
             (Scenario::OrtTop1, OnnxVariant::Top1),
+            (Scenario::OrtTop1Gather, OnnxVariant::Top1Gather),
             (Scenario::OrtDense, OnnxVariant::Dense),
         ] {
             if wants(name) {
@@ -250,6 +260,7 @@ fn bench_scenarios(
             time_ort_peers(peers, variant, z, rows, iters, warmup, deadline, results)
         };
         ort(results, OnnxVariant::Top1, &null.z)?;
+        ort(results, OnnxVariant::Top1Gather, &null.z)?;
         if wants(Scenario::PatchExpert) {
             time_patch(
                 results,
@@ -263,6 +274,7 @@ fn bench_scenarios(
             time_patch(results, mode, Precision::Bf16, &expert.z)?;
         }
         ort(results, OnnxVariant::Top1, &expert.z)?;
+        ort(results, OnnxVariant::Top1Gather, &expert.z)?;
         ort(results, OnnxVariant::Dense, &expert.z)?;
         if wants(Scenario::ShmRoundtrip) {
             bench_shm_roundtrip(bytes, reb, &[&null.z, &expert.z], args, deadline, results)?;
