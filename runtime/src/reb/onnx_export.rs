@@ -226,7 +226,6 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
     g.init_i64("shape_routes", &[1], &[routes as i64]);
     g.init_i64("shape_scalar", &[0], &[]);
     g.init_i64("zero_i64", &[], &[0]);
-    g.init_i64("one_i64", &[], &[1]);
     g.node(
         "ReduceMean",
         &[INPUT_HIDDEN],
@@ -297,6 +296,7 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
         }
         OnnxVariant::Top1Gather => {
             stacked_experts(&mut g, weights);
+            g.init_i64("one_i64", &[], &[1]);
             g.node("Greater", &["r", "zero_i64"], &["is_expert"], vec![]);
             g.node("Sub", &["r", "one_i64"], &["r_minus_1"], vec![]);
             let mut then = Graph::new("expert_branch");
@@ -332,6 +332,7 @@ pub fn export_reb_onnx(weights: &RebWeights, variant: OnnxVariant) -> Vec<u8> {
         }
         OnnxVariant::Dense => {
             stacked_experts(&mut g, weights);
+            g.init_i64("one_i64", &[], &[1]);
             g.node("Greater", &["r", "zero_i64"], &["is_expert"], vec![]);
             g.node("Sub", &["r", "one_i64"], &["r_minus_1"], vec![]);
             g.node("Max", &["r_minus_1", "zero_i64"], &["expert_index"], vec![]);
@@ -393,7 +394,9 @@ fn null_branch(d: usize) -> GraphProto {
 
 /// The branch that runs expert `r` (the outer scope's route) for `r` in `lo..=hi`: expert
 /// `lo` itself when `lo == hi`, else `If(r < m)` over the halves `lo..m` and `m..=hi`.
-/// Each expert's leaf holds that expert's transposed weights as its own initializers.
+/// Each expert's leaf holds that expert's transposed weights as its own initializers:
+/// ONNX Runtime 1.31 runs that at the speed of a graph of the expert alone, and the same
+/// weights referenced from the outer scope about 1.3x slower (1 thread, paper shapes).
 fn expert_tree(weights: &RebWeights, lo: usize, hi: usize) -> GraphProto {
     let d = weights.dims.hidden_dim;
     if lo == hi {
@@ -600,6 +603,7 @@ mod tests {
     use super::*;
     use crate::reb::InitOptions;
     use prost::Message;
+    use std::collections::BTreeSet;
     use tract_onnx::pb::ModelProto;
 
     fn small() -> RebWeights {
@@ -634,6 +638,19 @@ mod tests {
             let ops: Vec<_> = graph.node.iter().map(|n| n.op_type.as_str()).collect();
             assert_eq!(ops.contains(&"If"), variant != OnnxVariant::Dense);
             assert_eq!(ops.contains(&"Where"), variant == OnnxVariant::Dense);
+            // Every initializer feeds a node (ONNX Runtime warns about unused ones), and
+            // node names are unique across the nested graphs.
+            let mut all = Vec::new();
+            graphs(&graph, 0, &mut all);
+            let nodes = || all.iter().flat_map(|(_, g)| &g.node);
+            let used: BTreeSet<&str> = nodes().flat_map(|n| &n.input).map(String::as_str).collect();
+            for (_, g) in &all {
+                for t in &g.initializer {
+                    assert!(used.contains(t.name.as_str()), "{variant:?}: {}", t.name);
+                }
+            }
+            let names: BTreeSet<&str> = nodes().map(|n| n.name.as_str()).collect();
+            assert_eq!(names.len(), nodes().count(), "{variant:?}");
         }
     }
 
