@@ -21,9 +21,10 @@ use std::time::{Duration, Instant};
 /// Arguments of `failpatch bench`.
 #[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    /// Which scenario to time (`all` runs every one but `ort-top1-gather` and `controller`).
-    #[arg(long, value_enum, default_value_t = Scenario::All)]
-    scenario: Scenario,
+    /// Which scenarios to time, comma-separated (`all` runs every one but
+    /// `ort-top1-gather` and `controller`); they run in table order in one process.
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 1.., default_value = "all")]
+    scenario: Vec<Scenario>,
     /// Timed iterations per scenario (after warm-up).
     #[arg(long, default_value_t = 2000)]
     iters: usize,
@@ -96,7 +97,7 @@ enum Scenario {
 }
 
 pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
-    let (scenario, iters, warmup) = (args.scenario, args.iters, args.warmup);
+    let (iters, warmup) = (args.iters, args.warmup);
     let deadline = Duration::from_micros(args.deadline_us);
     let bytes = match &args.reb {
         Some(path) => std::fs::read(path)
@@ -132,11 +133,12 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         None => (Vec::new(), Vec::new()),
     };
     if let Some(path) = &args.json {
+        let scenario_names: Vec<_> = args.scenario.iter().map(|&s| scenario_name(s)).collect();
         let document = serde_json::json!({
             "failpatch": failpatch::VERSION,
             "machine": machine_json(reb.kernel().name(), reb.bf16_kernel().name()),
             "settings": {
-                "scenario": scenario_name(scenario),
+                "scenario": scenario_names.join(","),
                 "iters": iters,
                 "warmup": warmup,
                 "deadline_us": args.deadline_us,
@@ -182,14 +184,14 @@ fn bench_scenarios(
     reb: &Arc<Reb>,
     results: &mut Results,
 ) -> Result<(), String> {
-    let (scenario, iters, warmup) = (args.scenario, args.iters, args.warmup);
+    let (iters, warmup) = (args.iters, args.warmup);
     let deadline = Duration::from_micros(args.deadline_us);
     let dims = reb.dims();
     let (rows, d) = (50, dims.hidden_dim);
     let all_threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let wants = |s: Scenario| {
-        scenario == s
-            || (scenario == Scenario::All
+        args.scenario.contains(&s)
+            || (args.scenario.contains(&Scenario::All)
                 && !matches!(s, Scenario::Controller | Scenario::OrtTop1Gather))
     };
     if wants(Scenario::PolicyChunk) {

@@ -357,6 +357,35 @@ fn demo_shows_null_on_clean_chunks_and_experts_correcting_the_planted_failure() 
 }
 
 #[test]
+fn bench_runs_a_comma_separated_list_of_scenarios_in_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let o = failpatch(&[
+        "bench",
+        "--scenario",
+        "patch-null,patch-expert",
+        "--iters",
+        "5",
+        "--warmup",
+        "1",
+        "--json",
+        path(&json),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(doc["complete"], true, "{doc}");
+    assert_eq!(doc["settings"]["scenario"], "patch-null,patch-expert");
+    let scenarios: Vec<_> = doc["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["scenario"].as_str().unwrap())
+        .collect();
+    assert_eq!(scenarios, ["patch-null", "patch-expert"], "{doc}");
+}
+
+#[test]
 fn bench_shm_roundtrip_writes_json_with_both_transports() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("bench.json");
