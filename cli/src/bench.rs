@@ -21,9 +21,10 @@ use std::time::{Duration, Instant};
 /// Arguments of `failpatch bench`.
 #[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    /// Which scenario to time (`all` runs every one but `controller`).
-    #[arg(long, value_enum, default_value_t = Scenario::All)]
-    scenario: Scenario,
+    /// Which scenarios to time, comma-separated (`all` runs every one but
+    /// `ort-top1-gather` and `controller`); they run in table order in one process.
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 1.., default_value = "all")]
+    scenario: Vec<Scenario>,
     /// Timed iterations per scenario (after warm-up).
     #[arg(long, default_value_t = 2000)]
     iters: usize,
@@ -71,9 +72,13 @@ enum Scenario {
     /// `patch-expert` with the expert GEMMs in bf16 (`Precision::Bf16`: bf16 weights and
     /// activations, f32 accumulation; AMX-BF16 or AVX512-BF16 where the CPU has it).
     PatchExpertBf16,
-    /// ONNX Runtime on the Top-1 export (an `If` on the route runs the gathered chosen
-    /// expert), on the Null-routed and expert-routed hidden states, 1 thread and all.
+    /// ONNX Runtime on the Top-1 export (nested `If`s on the route run only the chosen
+    /// expert, from its own weight initializers), on the Null-routed and expert-routed
+    /// hidden states, 1 thread and all.
     OrtTop1,
+    /// `ort-top1` on the gather export (the chosen expert's weights gathered from stacked
+    /// weights, a copy per call), for comparison (not part of `all`).
+    OrtTop1Gather,
     /// ONNX Runtime on the dense export (all K experts evaluated, the chosen one
     /// selected), on the expert-routed hidden states, 1 thread and all.
     OrtDense,
@@ -87,12 +92,13 @@ enum Scenario {
     /// (200 s at the default 10000; not part of `all`): tick latency, worst tick, loop
     /// overruns, chunk misses and holds.
     Controller,
-    /// Every scenario above except `controller` (which takes --ticks / 50 seconds).
+    /// Every scenario above except `ort-top1-gather` and `controller` (which takes
+    /// --ticks / 50 seconds).
     All,
 }
 
 pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
-    let (scenario, iters, warmup) = (args.scenario, args.iters, args.warmup);
+    let (iters, warmup) = (args.iters, args.warmup);
     let deadline = Duration::from_micros(args.deadline_us);
     let bytes = match &args.reb {
         Some(path) => std::fs::read(path)
@@ -128,11 +134,12 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         None => (Vec::new(), Vec::new()),
     };
     if let Some(path) = &args.json {
+        let scenario_names: Vec<_> = args.scenario.iter().map(|&s| scenario_name(s)).collect();
         let document = serde_json::json!({
             "failpatch": failpatch::VERSION,
             "machine": machine_json(reb.kernel().name(), reb.bf16_kernel().name()),
             "settings": {
-                "scenario": scenario_name(scenario),
+                "scenario": scenario_names.join(","),
                 "iters": iters,
                 "warmup": warmup,
                 "deadline_us": args.deadline_us,
@@ -178,13 +185,16 @@ fn bench_scenarios(
     reb: &Arc<Reb>,
     results: &mut Results,
 ) -> Result<(), String> {
-    let (scenario, iters, warmup) = (args.scenario, args.iters, args.warmup);
+    let (iters, warmup) = (args.iters, args.warmup);
     let deadline = Duration::from_micros(args.deadline_us);
     let dims = reb.dims();
     let (rows, d) = (50, dims.hidden_dim);
     let all_threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let wants =
-        |s: Scenario| scenario == s || (scenario == Scenario::All && s != Scenario::Controller);
+    let wants = |s: Scenario| {
+        args.scenario.contains(&s)
+            || (args.scenario.contains(&Scenario::All)
+                && !matches!(s, Scenario::Controller | Scenario::OrtTop1Gather))
+    };
     if wants(Scenario::PolicyChunk) {
         bench_policy_chunk(reb.clone(), iters.clamp(1, 50), warmup.clamp(1, 5), results)?;
     }
@@ -193,6 +203,7 @@ fn bench_scenarios(
         Scenario::PatchExpert,
         Scenario::PatchExpertBf16,
         Scenario::OrtTop1,
+        Scenario::OrtTop1Gather,
         Scenario::OrtDense,
         Scenario::ShmRoundtrip,
     ];
@@ -205,6 +216,7 @@ fn bench_scenarios(
         let mut peers = Vec::new();
         for (name, variant) in [
             (Scenario::OrtTop1, OnnxVariant::Top1),
+            (Scenario::OrtTop1Gather, OnnxVariant::Top1Gather),
             (Scenario::OrtDense, OnnxVariant::Dense),
         ] {
             if wants(name) {
@@ -251,6 +263,7 @@ fn bench_scenarios(
             time_ort_peers(peers, variant, z, rows, iters, warmup, deadline, results)
         };
         ort(results, OnnxVariant::Top1, &null.z)?;
+        ort(results, OnnxVariant::Top1Gather, &null.z)?;
         if wants(Scenario::PatchExpert) {
             time_patch(
                 results,
@@ -264,6 +277,7 @@ fn bench_scenarios(
             time_patch(results, mode, Precision::Bf16, &expert.z)?;
         }
         ort(results, OnnxVariant::Top1, &expert.z)?;
+        ort(results, OnnxVariant::Top1Gather, &expert.z)?;
         ort(results, OnnxVariant::Dense, &expert.z)?;
         if wants(Scenario::ShmRoundtrip) {
             bench_shm_roundtrip(bytes, reb, &[&null.z, &expert.z], args, deadline, results)?;
