@@ -169,6 +169,7 @@ void observe(const Robot &robot, std::vector<Input> &inputs) {
         std::memset(in.data.data(), 1, n);
         break;
       case FP_DTYPE_F16:
+      case FP_DTYPE_BF16:  // not an input dtype (REB weights only); zeros
         std::memset(in.data.data(), 0, in.data.size());
         break;
     }

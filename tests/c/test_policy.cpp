@@ -505,9 +505,9 @@ void test_controller(const std::string &dir, const std::string &reb_path,
   st.struct_size = 0;
   CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_INVALID_ARGUMENT);
   // An older caller's stats (up to last_routes_len): the fields past it stay untouched.
-  st.struct_size = offsetof(fp_controller_stats, inference_p999_ns);
+  st.struct_size = offsetof(struct fp_controller_stats, inference_p999_ns);
   CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
-  CHECK(st.struct_size == offsetof(fp_controller_stats, inference_p999_ns),
+  CHECK(st.struct_size == offsetof(struct fp_controller_stats, inference_p999_ns),
         "struct_size rewritten: %zu", st.struct_size);
   {
     struct fp_controller_stats poisoned;
