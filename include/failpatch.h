@@ -316,6 +316,12 @@ struct fp_controller_options {
    * Refused without CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK.
    */
   bool lock_memory;
+  /**
+   * Hold /dev/cpu_dma_latency at 0 while the controller lives (idle CPUs poll instead
+   * of halting: faster wake-ups of the control and inference threads, more power).
+   * Refused without write access to it (root).
+   */
+  bool hold_cpu_dma_latency;
 };
 
 /**

@@ -3,6 +3,7 @@
 //! summary table, `--json` document and `--plots` histograms.
 
 use super::{load_policy, synthetic_observation, Rng};
+use crate::load::Load;
 use clap::ValueEnum;
 use failpatch::backend::BackendKind;
 use failpatch::controller::{Controller, ControllerOptions, Lead, TickStatus};
@@ -10,6 +11,7 @@ use failpatch::policy::{Noise, Observation, Policy, TensorData};
 #[cfg(feature = "ort")]
 use failpatch::reb::{export_reb_onnx, onnx_export, RebWeights};
 use failpatch::reb::{InitOptions, OnnxVariant};
+use failpatch::rt::ThreadPlacement;
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
 use failpatch_cli::latency::LatencySummary;
 use failpatch_cli::latency_plot::write_histogram_svg;
@@ -60,7 +62,25 @@ pub(crate) struct BenchArgs {
     /// CPU 1, as a deployment that gives the sidecar its own core would.
     #[arg(long)]
     pin: bool,
+    /// Real-time placement: the measuring thread (the patch loop, the control loop) runs
+    /// SCHED_FIFO 80 on CPU 0 with memory locked and /dev/cpu_dma_latency held at 0; the
+    /// controller's inference thread SCHED_FIFO 70 on the last CPU. Needs CAP_SYS_NICE,
+    /// CAP_IPC_LOCK and write access to /dev/cpu_dma_latency (root).
+    #[arg(long)]
+    rt: bool,
+    /// Interference: N busy processes at normal priority for the whole bench, started and
+    /// stopped by the bench itself.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    load: usize,
 }
+
+/// The placement `--rt` gives the measuring thread.
+const RT_MEASURING: ThreadPlacement = ThreadPlacement {
+    cpu: Some(0),
+    fifo_priority: Some(80),
+    lock_memory: true,
+    hold_cpu_dma_latency: true,
+};
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Scenario {
@@ -128,7 +148,23 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         keep_samples: args.plots.is_some(),
         ..Results::default()
     };
+    // The interference outlives every scenario: a bound well above any bench's length.
+    let load = Load::start(args.load, Duration::from_secs(3600))?;
+    let _placed = match args.rt {
+        true => RT_MEASURING.apply().map_err(|e| format!("--rt: {e}"))?,
+        false => Default::default(),
+    };
+    println!(
+        "interference: {} busy processes; real-time placement: {}",
+        load.len(),
+        if args.rt {
+            "SCHED_FIFO 80 on CPU 0, memory locked, /dev/cpu_dma_latency held at 0 (controller inference: SCHED_FIFO 70 on the last CPU)"
+        } else {
+            "none"
+        }
+    );
     let outcome = bench_scenarios(args, &bytes, &reb, &mut results);
+    drop(load);
     let (plots, plot_errors) = match &args.plots {
         Some(dir) => results.write_plots(dir),
         None => (Vec::new(), Vec::new()),
@@ -153,6 +189,8 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
                 "n_exec": args.n_exec,
                 "lead": lead_name(args.lead),
                 "backend": args.backend,
+                "rt": args.rt,
+                "load": args.load,
                 "profile": if cfg!(debug_assertions) { "debug" } else { "release" },
             },
             "complete": outcome.is_ok(),
@@ -362,6 +400,11 @@ impl Results {
             object.insert("p50_us".into(), us(s.p50).into());
             object.insert("p99_us".into(), us(s.p99).into());
             object.insert("p999_us".into(), us(s.p999).into());
+            let ratio = s.p999.as_secs_f64() / s.p50.as_secs_f64().max(1e-12);
+            object.insert(
+                "p999_over_p50".into(),
+                ((ratio * 100.0).round() / 100.0).into(),
+            );
             object.insert("max_us".into(), us(s.max).into());
             object.insert("misses".into(), deadline.map(|_| s.misses).into());
             object.insert("deadline_us".into(), deadline.map(us).into());
@@ -819,9 +862,21 @@ fn bench_controller(reb: Arc<Reb>, args: &BenchArgs, results: &mut Results) -> R
             .map(|i| synthetic_observation(&policy, 10 + i, options.vocab as i64))
             .collect();
         let patcher = Patcher::new(reb, horizon).map_err(|e| e.to_string())?;
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let worker = ThreadPlacement {
+            cpu: Some(cpus - 1),
+            fifo_priority: Some(70),
+            lock_memory: false,
+            hold_cpu_dma_latency: false,
+        };
         let controller_options = ControllerOptions {
             n_exec: args.n_exec,
             lead: args.lead,
+            worker: if args.rt {
+                worker
+            } else {
+                ThreadPlacement::default()
+            },
             ..ControllerOptions::default()
         };
         let mut controller = Controller::new(policy, Some(patcher), controller_options)
@@ -895,6 +950,8 @@ fn bench_controller(reb: Arc<Reb>, args: &BenchArgs, results: &mut Results) -> R
             "scenario": "controller",
             "engine": args.backend,
             "metric": "tick",
+            "rt": args.rt,
+            "load": args.load,
             "ticks": args.ticks,
             "period_us": PERIOD.as_micros() as u64,
             "n_exec": args.n_exec,
@@ -913,20 +970,24 @@ fn bench_controller(reb: Arc<Reb>, args: &BenchArgs, results: &mut Results) -> R
             "worst_inference_us": stats.worst_inference.as_secs_f64() * 1e6,
             "first_chunk_us": first_chunk.as_secs_f64() * 1e6,
         });
-        let label = format!("controller   {:<10} tick    ", args.backend);
+        let placement = if args.rt { "rt" } else { "" };
+        let label = format!("controller   {:<10} {placement:<3} tick    ", args.backend);
         results.add(&label, fields, &mut samples, Some(PERIOD));
         let fields = serde_json::json!({
             "scenario": "controller",
             "engine": args.backend,
             "metric": "wake_lateness",
         });
-        let label = format!("controller   {:<10} wake-up ", args.backend);
+        let label = format!("controller   {:<10} {placement:<3} wake-up ", args.backend);
         results.add(&label, fields, &mut lateness, None);
         println!(
-            "controller: worst tick #{} ({:.1} us), {overruns} loop overruns, {chunks} chunks, {misses} chunk misses, {holds} holds, {errors} errors, worst inference {:.1} ms",
+            "controller: worst tick #{} ({:.1} us), {overruns} loop overruns, {chunks} chunks, {misses} chunk misses, {holds} holds, {errors} errors, worst inference {:.1} ms, inference p99.9 {:.1} ms, lead {} ticks, margin {:.1} ms",
             worst.0,
             worst.1.as_secs_f64() * 1e6,
-            ms(stats.worst_inference)
+            ms(stats.worst_inference),
+            ms(stats.inference_p999),
+            stats.lead,
+            stats.margin_ns as f64 / 1e6
         );
         Ok(())
     };

@@ -20,6 +20,7 @@ use std::time::Duration;
 
 mod bench;
 mod demo;
+mod load;
 use bench::{bench, bench_uds_server, BenchArgs};
 
 #[derive(Parser)]
@@ -107,6 +108,13 @@ enum Command {
         #[arg(long, default_value_t = 50)]
         max_rows: usize,
     },
+    /// A busy process of `bench --load N` (internal): spins for at most `seconds`.
+    #[command(hide = true)]
+    BenchBusy {
+        /// Upper bound on the run time.
+        #[arg(long, default_value_t = 600)]
+        seconds: u64,
+    },
     /// Run the frozen policy for one chunk (optionally patched by a REB).
     Run(RunArgs),
     /// Serve Top-1 patches over iceoryx2 shared memory (contract 3) until SIGINT/SIGTERM.
@@ -139,6 +147,10 @@ enum Command {
         /// Lock all memory in RAM (mlockall; needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK).
         #[arg(long)]
         lock_memory: bool,
+        /// Hold /dev/cpu_dma_latency at 0 while serving (idle CPUs poll instead of
+        /// halting: faster wake-ups, more power; needs root).
+        #[arg(long)]
+        hold_cpu_dma_latency: bool,
     },
     /// Write a valid random REB.
     InitReb {
@@ -316,12 +328,14 @@ fn main() -> ExitCode {
             cpu,
             rt_priority,
             lock_memory,
+            hold_cpu_dma_latency,
         } => sidecar(
             &reb,
             ThreadPlacement {
                 cpu,
                 fifo_priority: rt_priority,
                 lock_memory,
+                hold_cpu_dma_latency,
             },
             SidecarOptions {
                 service,
@@ -338,6 +352,7 @@ fn main() -> ExitCode {
             socket,
             max_rows,
         } => bench_uds_server(&reb, &socket, max_rows),
+        Command::BenchBusy { seconds } => load::busy(seconds),
         Command::Patch {
             reb,
             hidden,
@@ -388,7 +403,7 @@ fn sidecar(
     options: SidecarOptions,
 ) -> Result<(), String> {
     init_logging();
-    placement.apply().map_err(|e| e.to_string())?;
+    let _placed = placement.apply().map_err(|e| e.to_string())?;
     let reb = Arc::new(Reb::load(reb_path).map_err(|e| format!("{}: {e}", reb_path.display()))?);
     let dims = reb.dims();
     let (max_rows, precision) = (options.max_rows, options.precision);

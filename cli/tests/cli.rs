@@ -368,14 +368,34 @@ fn bench_runs_a_comma_separated_list_of_scenarios_in_one_run() {
         "5",
         "--warmup",
         "1",
+        "--load",
+        "1",
+        "--rt",
         "--json",
         path(&json),
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    if !o.status.success() && stderr.contains("--rt") {
+        // Without CAP_SYS_NICE / CAP_IPC_LOCK the refusal must say what is missing.
+        assert!(stderr.contains("CAP_"), "{stderr}");
+        panic!("this test needs root for --rt (SCHED_FIFO, mlockall): {stderr}");
+    }
+    assert!(o.status.success(), "{stderr}");
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(doc["complete"], true, "{doc}");
     assert_eq!(doc["settings"]["scenario"], "patch-null,patch-expert");
+    assert_eq!(doc["settings"]["load"], 1, "{doc}");
+    assert_eq!(doc["settings"]["rt"], true, "{doc}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("interference: 1 busy processes"),
+        "{stdout}"
+    );
+    for row in doc["results"].as_array().unwrap() {
+        let ratio = row["p999_over_p50"].as_f64().unwrap_or(0.0);
+        assert!(ratio >= 1.0, "p99.9/p50 of {row}");
+    }
     let scenarios: Vec<_> = doc["results"]
         .as_array()
         .unwrap()

@@ -311,10 +311,13 @@ impl Controller {
         let worker = std::thread::Builder::new()
             .name("failpatch-inference".into())
             .spawn(move || {
-                if let Err(e) = placement.apply() {
-                    let _ = opened.send(Err(StartError::Rt(e)));
-                    return;
-                }
+                let _placed = match placement.apply() {
+                    Ok(placed) => placed,
+                    Err(e) => {
+                        let _ = opened.send(Err(StartError::Rt(e)));
+                        return;
+                    }
+                };
                 // iceoryx2 ports stay on the thread that created them.
                 let publisher = match service
                     .as_deref()

@@ -199,12 +199,23 @@ pub struct ThreadPlacement {
     pub fifo_priority: Option<i32>,
     /// Lock the process's memory ([`lock_memory`]) and prefault this thread's stack.
     pub lock_memory: bool,
+    /// Hold `/dev/cpu_dma_latency` at 0 us while the returned [`AppliedPlacement`]
+    /// lives ([`DmaLatencyHold`]): idle CPUs poll instead of halting, which on a VM saves
+    /// the vCPU wake-up (measured here: a 50 Hz loop's wake-up p99.9 1.6 ms -> 0.25 ms).
+    pub hold_cpu_dma_latency: bool,
+}
+
+/// What [`ThreadPlacement::apply`] holds: keep it alive as long as the thread runs.
+#[derive(Default)]
+pub struct AppliedPlacement {
+    _dma_latency: Option<DmaLatencyHold>,
 }
 
 impl ThreadPlacement {
     /// Applies the settings to the calling thread in the order affinity, memory,
-    /// priority; the first refusal is the error (and the later settings are not tried).
-    pub fn apply(&self) -> Result<(), RtError> {
+    /// priority, latency hold; the first refusal is the error (and the later settings are
+    /// not tried).
+    pub fn apply(&self) -> Result<AppliedPlacement, RtError> {
         if let Some(cpu) = self.cpu {
             pin_to_cpu(cpu)?;
         }
@@ -215,7 +226,13 @@ impl ThreadPlacement {
         if let Some(priority) = self.fifo_priority {
             set_fifo_priority(priority)?;
         }
-        Ok(())
+        let dma_latency = match self.hold_cpu_dma_latency {
+            true => Some(DmaLatencyHold::new()?),
+            false => None,
+        };
+        Ok(AppliedPlacement {
+            _dma_latency: dma_latency,
+        })
     }
 
     /// Whether any setting is asked for.

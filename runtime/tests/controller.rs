@@ -194,6 +194,7 @@ fn the_inference_thread_runs_where_and_how_it_is_told_or_says_why_not() {
             cpu: Some(0),
             fifo_priority: Some(10),
             lock_memory: false,
+            hold_cpu_dma_latency: false,
         },
         ..ControllerOptions::default()
     };

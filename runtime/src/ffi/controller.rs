@@ -52,6 +52,10 @@ pub struct fp_controller_options {
     /// mlockall(MCL_CURRENT | MCL_FUTURE) and prefault the inference thread's stack.
     /// Refused without CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK.
     pub lock_memory: bool,
+    /// Hold /dev/cpu_dma_latency at 0 while the controller lives (idle CPUs poll instead
+    /// of halting: faster wake-ups of the control and inference threads, more power).
+    /// Refused without write access to it (root).
+    pub hold_cpu_dma_latency: bool,
 }
 versioned!(fp_controller_options);
 
@@ -135,6 +139,7 @@ pub extern "C" fn fp_controller_options_default() -> fp_controller_options {
         worker_cpu: -1,
         worker_priority: 0,
         lock_memory: false,
+        hold_cpu_dma_latency: false,
     }
 }
 
@@ -162,6 +167,7 @@ fn controller_options(o: &fp_controller_options) -> Result<ControllerOptions, fp
             cpu,
             fifo_priority,
             lock_memory: o.lock_memory,
+            hold_cpu_dma_latency: o.hold_cpu_dma_latency,
         },
     })
 }
