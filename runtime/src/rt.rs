@@ -56,11 +56,19 @@ pub fn lock_memory() -> Result<(), RtError> {
     {
         // SAFETY: mlockall has no memory-safety preconditions.
         if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
-            return Err(os_error(
-                "mlockall(MCL_CURRENT | MCL_FUTURE)".into(),
-                "CAP_IPC_LOCK or a RLIMIT_MEMLOCK as large as the process",
-                io::Error::last_os_error(),
-            ));
+            let what = "mlockall(MCL_CURRENT | MCL_FUTURE)".to_string();
+            let needs = "CAP_IPC_LOCK or a RLIMIT_MEMLOCK as large as the process";
+            let source = io::Error::last_os_error();
+            // ENOMEM: an unprivileged caller whose RLIMIT_MEMLOCK is smaller than the
+            // process (mlockall(2)); a missing privilege as much as EPERM is.
+            if source.raw_os_error() == Some(libc::ENOMEM) {
+                return Err(RtError::NotPermitted {
+                    what,
+                    needs,
+                    source,
+                });
+            }
+            return Err(os_error(what, needs, source));
         }
         Ok(())
     }

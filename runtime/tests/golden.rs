@@ -1,6 +1,7 @@
 //! The Rust REB against the independent numpy reference (tests/reference), on golden
 //! cases it generates: several shapes, F32/BF16/F16 weights, natural and forced routes,
-//! ties, the norm guard, residual scale and eps. Every kernel is checked.
+//! ties, the norm guard, residual scale and eps. Every kernel is checked, and the same
+//! body runs through the C ABI (common/surface.rs).
 
 #[path = "common/bins.rs"]
 mod bins;
@@ -9,14 +10,14 @@ mod kernels;
 
 #[path = "../../tests/common/mod.rs"]
 mod common;
+#[path = "common/surface.rs"]
+mod surface;
 
 use common::{read, reference, rel_err};
-use failpatch::kernels::Kernel;
 use failpatch::tensor_file::read_f32;
-use failpatch::{Patcher, PatcherOptions, Reb, RouteMode};
 use std::path::Path;
 use std::process::Command;
-use std::sync::Arc;
+use surface::{CAbi, RustApi, Surface};
 
 /// f32 compute against float64 on the file's exact values.
 const TOLERANCE: f64 = 1e-5;
@@ -94,60 +95,59 @@ fn golden_dir() -> tempfile::TempDir {
     dir
 }
 
-#[test]
-fn rust_api_matches_the_numpy_reference_with_every_kernel() {
-    let dir = golden_dir();
-    let dir = dir.path();
-    let kernels: Vec<Kernel> = kernels::f32_kernels("golden");
+/// The golden cases through one surface (one body for the Rust API and the C ABI).
+fn golden_cases_through(surface: &dyn Surface, dir: &Path) {
+    let what = surface.name();
     for case in cases(dir) {
         let hidden = read_f32(&dir.join(&case.hidden), "action_hidden").unwrap();
         let d = *hidden.shape.last().unwrap();
         let rows = hidden.values.len() / d;
-        for &kernel in &kernels {
-            let mut reb =
-                Reb::load(dir.join(&case.reb)).unwrap_or_else(|e| panic!("{}: {e}", case.name));
-            assert!(reb.set_kernel(kernel));
-            let a = reb.dims().action_dim;
-            assert_eq!(a > 0, case.has_action, "{}", case.name);
-            let options = PatcherOptions {
-                max_rows: rows,
-                max_patch_norm: case.max_patch_norm,
-                route_mode: RouteMode::Top1,
-                ..PatcherOptions::default()
-            };
-            let mut patcher = Patcher::with_options(Arc::new(reb), options).unwrap();
-            let mut patched = vec![f32::NAN; rows * d];
-            let mut action = vec![f32::NAN; rows * a];
-            let info = patcher
-                .patch(
-                    &hidden.values,
-                    rows,
-                    d,
-                    (a > 0).then_some(&mut action[..]),
-                    Some(&mut patched),
-                )
-                .unwrap_or_else(|e| panic!("{}: {e}", case.name));
-            if case.max_patch_norm.is_some() && info.route != 0 {
-                assert!(
-                    info.clamped_rows > 0,
-                    "{}: the guard should clamp",
-                    case.name
-                );
+        let out = surface
+            .patch(
+                &dir.join(&case.reb),
+                &hidden.values,
+                rows,
+                d,
+                case.max_patch_norm,
+            )
+            .unwrap_or_else(|e| panic!("{what} {}: {e}", case.name));
+        assert_eq!(
+            !out.action.is_empty(),
+            case.has_action,
+            "{what} {}",
+            case.name
+        );
+        if let (Some(_), Some(clamped)) = (case.max_patch_norm, out.clamped_rows) {
+            if out.route != 0 {
+                assert!(clamped > 0, "{what} {}: the guard should clamp", case.name);
             }
-            let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
-            let probs = f64s(&info.probs[..info.num_routes as usize]);
-            let action = f64s(&action);
-            check(
-                &case,
-                dir,
-                info.route,
-                &probs,
-                &f64s(&patched),
-                (a > 0).then_some(&action[..]),
-                kernel.name(),
-            );
         }
+        let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+        let action = f64s(&out.action);
+        check(
+            &case,
+            dir,
+            out.route,
+            &f64s(&out.probs),
+            &f64s(&out.patched),
+            case.has_action.then_some(&action[..]),
+            &what,
+        );
     }
+}
+
+#[test]
+fn rust_api_matches_the_numpy_reference_with_every_kernel() {
+    let dir = golden_dir();
+    for kernel in kernels::f32_kernels("golden") {
+        golden_cases_through(&RustApi { kernel }, dir.path());
+    }
+}
+
+#[test]
+fn c_abi_matches_the_numpy_reference() {
+    let dir = golden_dir();
+    golden_cases_through(&CAbi, dir.path());
 }
 
 #[test]

@@ -1,14 +1,17 @@
 //! The frozen policy and flow loop against the independent Python reference
 //! (onnxruntime + numpy REB + Euler loop, tests/reference/policy_reference.py), for both
 //! backends, on split, ordinary (Gemm and MatMul+Add, named and found hidden tensor),
-//! no-prefix and other-shaped policies, with and without a REB; and every malformed
-//! policy directory gets a typed error.
+//! no-prefix and other-shaped policies, with and without a REB, through the Rust API and
+//! the C ABI (one body, common/surface.rs); and every malformed policy directory gets a
+//! typed error.
 
 #[path = "common/bins.rs"]
 mod bins;
 
 #[path = "../../tests/common/mod.rs"]
 mod common;
+#[path = "common/surface.rs"]
+mod surface;
 
 use common::{read, reference_script, rel_err};
 use failpatch::backend::BackendKind;
@@ -16,6 +19,7 @@ use failpatch::policy::{Noise, Observation, Policy, PolicyError};
 use failpatch::{Patcher, Reb};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
+use surface::{CAbi, RustApi, Surface};
 
 /// Actions within 1e-4 of the reference (contract: relative error on actions).
 const TOLERANCE: f64 = 1e-4;
@@ -68,8 +72,44 @@ fn cases() -> Vec<Case> {
         .collect()
 }
 
+/// The reference cases through one surface on every backend (one body for the Rust API
+/// and the C ABI).
+fn reference_cases_through(surface: &dyn Surface) {
+    for backend in backends() {
+        for case in cases() {
+            let what = format!("{} on {} ({})", backend.name(), case.name, surface.name());
+            let manifest = failpatch::policy::Manifest::load(&case.policy).unwrap();
+            let obs = Observation::load(&case.obs, &manifest.observation).unwrap();
+            let noise = failpatch::tensor_file::read_f32(&case.noise, "noise").unwrap();
+            let chunk = surface
+                .infer(
+                    &case.policy,
+                    backend,
+                    case.reb.as_deref(),
+                    &obs,
+                    &noise.values,
+                )
+                .unwrap_or_else(|e| panic!("{what}: {e}"));
+            let routes: Vec<f64> = chunk.routes.iter().map(|&r| r as f64).collect();
+            assert_eq!(
+                routes,
+                read(&case.expected, "routes").data,
+                "{what}: routes"
+            );
+            let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+            let want = read(&case.expected, "actions");
+            let e = rel_err(&f64s(&chunk.actions), &want.data);
+            assert!(e <= TOLERANCE, "{what}: actions relative error {e:e}");
+        }
+    }
+}
+
 #[test]
 fn both_backends_reproduce_the_onnxruntime_reference() {
+    reference_cases_through(&RustApi {
+        kernel: failpatch::kernels::Kernel::detect(),
+    });
+    // What only the Rust API shows: normalised actions, probabilities, timings.
     for backend in backends() {
         for case in cases() {
             let what = format!("{} on {}", backend.name(), case.name);
@@ -85,21 +125,13 @@ fn both_backends_reproduce_the_onnxruntime_reference() {
             let chunk = policy
                 .infer(&obs, Noise::Given(&noise.values), patcher.as_mut())
                 .unwrap_or_else(|e| panic!("{what}: {e}"));
-            let routes: Vec<f64> = chunk.routes.iter().map(|&r| r as f64).collect();
-            assert_eq!(
-                routes,
-                read(&case.expected, "routes").data,
-                "{what}: routes"
-            );
             let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
-            for (name, got) in [
-                ("actions", &chunk.actions),
-                ("actions_normalized", &chunk.actions_normalized),
-            ] {
-                let want = read(&case.expected, name);
-                let e = rel_err(&f64s(got), &want.data);
-                assert!(e <= TOLERANCE, "{what}: {name} relative error {e:e}");
-            }
+            let want = read(&case.expected, "actions_normalized");
+            let e = rel_err(&f64s(&chunk.actions_normalized), &want.data);
+            assert!(
+                e <= TOLERANCE,
+                "{what}: actions_normalized relative error {e:e}"
+            );
             assert_eq!(chunk.timings.steps.len(), m.num_steps);
             if case.reb.is_some() {
                 assert_eq!(chunk.probs.len(), m.num_steps);
@@ -113,6 +145,11 @@ fn both_backends_reproduce_the_onnxruntime_reference() {
             }
         }
     }
+}
+
+#[test]
+fn the_c_abi_reproduces_the_onnxruntime_reference() {
+    reference_cases_through(&CAbi);
 }
 
 #[test]
