@@ -1,4 +1,5 @@
-# CMake package of libfailpatch (the C ABI, include/failpatch.h):
+# CMake package of libfailpatch (the C ABI, include/failpatch.h; its C++ wrapper
+# include/failpatch.hpp is in the same include directory):
 #
 #   find_package(failpatch CONFIG REQUIRED)          # with -Dfailpatch_DIR=<repo>/cmake
 #   target_link_libraries(app PRIVATE failpatch::failpatch)

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs the C SDK of failpatch into PREFIX: include/failpatch.h, lib/libfailpatch.so
+# Installs the C SDK of failpatch into PREFIX: include/failpatch.h (and failpatch.hpp, its
+# header-only C++ wrapper), lib/libfailpatch.so
 # and lib/libfailpatch.a, lib/pkgconfig/failpatch.pc, lib/cmake/failpatch/*.cmake.
 #
 #   scripts/install-c-sdk.sh PREFIX [PROFILE]     # PROFILE: release (default) or debug
@@ -20,7 +21,7 @@ done
 version="$(sed -n 's/^version = "\(.*\)"/\1/p' "$root/Cargo.toml" | head -n1)"
 mkdir -p "$prefix/include" "$prefix/lib/pkgconfig" "$prefix/lib/cmake/failpatch"
 prefix="$(cd "$prefix" && pwd)"
-install -m 644 "$root/include/failpatch.h" "$prefix/include/"
+install -m 644 "$root/include/failpatch.h" "$root/include/failpatch.hpp" "$prefix/include/"
 if [[ "${FAILPATCH_INSTALL_SYMLINK:-0}" == 1 ]]; then
   ln -sfn "$(cd "$target" && pwd)/libfailpatch.so" "$prefix/lib/libfailpatch.so"
   ln -sfn "$(cd "$target" && pwd)/libfailpatch.a" "$prefix/lib/libfailpatch.a"
