@@ -2,9 +2,11 @@
 //! (C11) and `tests/c/test_policy.cpp` (C++17) compiled with gcc/g++ against
 //! `include/failpatch.h`, linked with `libfailpatch.so` and once with `libfailpatch.a`,
 //! run plainly, under AddressSanitizer + UndefinedBehaviorSanitizer + LeakSanitizer and
-//! under valgrind; the pkg-config and CMake packages (`pkgconfig/`, `cmake/`,
-//! `scripts/install-c-sdk.sh`); `examples/cpp_controller` on the pi0.5-shaped test
-//! policy at 50 Hz with zero deadline misses; and `tests/c/test_shm.cpp` (C++17, plain
+//! under valgrind; `tests/c/test_cpp.cpp` (C++17) against the header-only C++ wrapper
+//! `include/failpatch.hpp`, linked shared, run plainly, under the sanitizers, under
+//! valgrind and once built with `-fno-exceptions`; the pkg-config and CMake packages
+//! (`pkgconfig/`, `cmake/`, `scripts/install-c-sdk.sh`); `examples/cpp_controller` on
+//! the pi0.5-shaped test policy at 50 Hz with zero deadline misses; and `tests/c/test_shm.cpp` (C++17, plain
 //! and under the sanitizers) against a real `failpatch sidecar` child process that this
 //! harness kills with SIGKILL and restarts while the program runs, plus a check that
 //! `fp_shm_client_patch` allocates nothing, served or timed out.
@@ -327,6 +329,11 @@ enum Link {
 
 /// Compiles `tests/c/SOURCE` into `data/OUT` and returns the executable.
 fn build(env: &Env, source: &str, out: &str, link: Link) -> PathBuf {
+    build_with(env, source, out, link, &[])
+}
+
+/// `build` with `extra` compiler flags (e.g. `-fno-exceptions`).
+fn build_with(env: &Env, source: &str, out: &str, link: Link, extra: &[&str]) -> PathBuf {
     let lang = if source.ends_with(".c") {
         Lang::C
     } else {
@@ -335,6 +342,7 @@ fn build(env: &Env, source: &str, out: &str, link: Link) -> PathBuf {
     let exe = env.path(out);
     let mut cmd = Command::new(compiler(lang));
     cmd.args(std_flags(lang))
+        .args(extra)
         .arg(format!("-I{}", env.root.join("include").display()))
         .arg(format!("-I{}", env.root.join("tests/c").display()));
     if link == Link::Sanitized {
@@ -385,6 +393,12 @@ fn policy_args(env: &Env) -> Vec<String> {
         env.data.display().to_string(),
         env.cli.display().to_string(),
     ]
+}
+
+/// test_cpp's arguments: test_policy's first four (the policy, its REB, the REB of
+/// another width, the scratch directory).
+fn cpp_args(env: &Env) -> Vec<String> {
+    policy_args(env)[..4].to_vec()
 }
 
 /// Runs a test program and checks that it reports no failed check.
@@ -468,6 +482,34 @@ fn cpp_policy_and_controller_test_passes() {
     );
 }
 
+#[test]
+fn cpp_wrapper_test_passes_with_and_without_exceptions() {
+    let _serial = serial();
+    let env = env();
+    let exe = build(env, "test_cpp.cpp", "test_cpp", Link::Shared);
+    let r = run_test_program(
+        Command::new(&exe).args(cpp_args(env)),
+        "test_cpp",
+        Duration::from_secs(300),
+    );
+    assert!(r.stdout.contains("C++ exceptions on"), "{}", r.text());
+    // Robot stacks often build with -fno-exceptions: the header compiles cleanly without
+    // them and its fp::nothrow form works (the throwing form compiles out).
+    let exe = build_with(
+        env,
+        "test_cpp.cpp",
+        "test_cpp_noexcept",
+        Link::Shared,
+        &["-fno-exceptions"],
+    );
+    let r = run_test_program(
+        Command::new(&exe).args(cpp_args(env)),
+        "test_cpp (-fno-exceptions)",
+        Duration::from_secs(300),
+    );
+    assert!(r.stdout.contains("C++ exceptions off"), "{}", r.text());
+}
+
 fn sanitizer_env(cmd: &mut Command) -> &mut Command {
     cmd.env(
         "ASAN_OPTIONS",
@@ -513,6 +555,19 @@ fn c_and_cpp_tests_are_clean_under_asan_ubsan_and_lsan() {
     let r = run_test_program(
         sanitizer_env(Command::new(&policy_exe).args(policy_args(env))),
         "test_policy (ASan+UBSan+LSan)",
+        Duration::from_secs(300),
+    );
+    assert!(!r.stderr.contains("Sanitizer"), "{}", r.text());
+}
+
+#[test]
+fn cpp_wrapper_test_is_clean_under_asan_ubsan_and_lsan() {
+    let _serial = serial();
+    let env = env();
+    let exe = build(env, "test_cpp.cpp", "test_cpp_asan", Link::Sanitized);
+    let r = run_test_program(
+        sanitizer_env(Command::new(&exe).args(cpp_args(env))),
+        "test_cpp (ASan+UBSan+LSan)",
         Duration::from_secs(300),
     );
     assert!(!r.stderr.contains("Sanitizer"), "{}", r.text());
@@ -579,6 +634,22 @@ fn c_and_cpp_tests_are_clean_under_valgrind() {
     assert!(!r.stderr.contains("=="), "valgrind reported: {}", r.text());
 }
 
+#[test]
+fn cpp_wrapper_test_is_clean_under_valgrind() {
+    let _serial = serial();
+    if !optional_tool("valgrind") {
+        return;
+    }
+    let env = env();
+    let exe = build(env, "test_cpp.cpp", "test_cpp", Link::Shared);
+    let r = run_test_program(
+        &mut valgrind(&cpp_args(env), &exe),
+        "test_cpp (valgrind)",
+        Duration::from_secs(600),
+    );
+    assert!(!r.stderr.contains("=="), "valgrind reported: {}", r.text());
+}
+
 /// Splits pkg-config output into arguments.
 fn words(s: &str) -> Vec<String> {
     s.split_whitespace().map(String::from).collect()
@@ -606,6 +677,7 @@ fn install_sdk(env: &Env, prefix: &str) -> PathBuf {
     );
     for f in [
         "include/failpatch.h",
+        "include/failpatch.hpp",
         "lib/libfailpatch.so",
         "lib/libfailpatch.a",
         "lib/pkgconfig/failpatch.pc",
