@@ -886,11 +886,13 @@ fn cmake_packages_build_the_example_and_the_c_tests() {
         "cmake-example",
         &defs,
     );
+    // The bf16 patch, and the REB's kernels printed from fp::Reb::info().
     let r = run_ok(
         Command::new(example.join("cpp_controller"))
             .arg(env.path("small"))
             .arg(env.path("reb_policy.safetensors"))
-            .arg("1"),
+            .arg("1")
+            .arg("--bf16"),
         Duration::from_secs(120),
     );
     let report = parse_report(&r.stdout);
@@ -898,6 +900,13 @@ fn cmake_packages_build_the_example_and_the_c_tests() {
     assert!(
         report.chunks >= 2 && report.routes_lines >= 2,
         "{}",
+        r.text()
+    );
+    assert!(
+        r.stdout.lines().any(|l| l.starts_with("REB: ")
+            && l.contains("kernels f32 ")
+            && l.ends_with("patching in bf16")),
+        "no REB/kernels line for --bf16: {}",
         r.text()
     );
     eprint!("{}", r.stdout);
@@ -921,14 +930,24 @@ fn cmake_packages_build_the_example_and_the_c_tests() {
         "cmake-example-installed",
         &[format!("-DCMAKE_PREFIX_PATH={}", prefix.display())],
     );
+    // --rt: the real-time placement, or a line saying why the OS refused it.
     let r = run_ok(
         Command::new(example.join("cpp_controller"))
             .arg(env.path("small"))
             .arg("-")
-            .arg("0.5"),
+            .arg("0.5")
+            .arg("--rt"),
         Duration::from_secs(120),
     );
     assert_eq!(parse_report(&r.stdout).errors, 0, "{}", r.text());
+    assert!(
+        r.stdout
+            .lines()
+            .any(|l| l.starts_with("rt: inference thread SCHED_FIFO")
+                || l.starts_with("rt: refused")),
+        "no rt line for --rt: {}",
+        r.text()
+    );
     // A wrong version is refused by failpatchConfigVersion.cmake.
     let probe = env.path("cmake-version-probe");
     std::fs::create_dir_all(&probe).unwrap();

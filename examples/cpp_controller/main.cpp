@@ -1,17 +1,21 @@
-// cpp_controller: a 50 Hz robot control loop on libfailpatch's replanning controller.
+// cpp_controller: a 50 Hz robot control loop on libfailpatch's replanning controller,
+// through the header-only C++ wrapper include/failpatch.hpp.
 //
-//   cpp_controller POLICY_DIR [REB|-] [SECONDS] [LEAD_TICKS]
+//   cpp_controller POLICY_DIR [REB|-] [SECONDS] [LEAD_TICKS] [--bf16] [--rt]
 //
 // Loads the frozen policy in POLICY_DIR (contract 2) and, unless REB is "-" or missing,
-// patches it with that Residual Expert Bank. fp_controller_new starts the inference
-// thread (execute 25 steps of each 50-step chunk, start the next inference LEAD_TICKS,
-// default 10, ticks before the boundary). The loop then runs at 50 Hz for SECONDS (default 4) against a
-// fake robot: each joint follows the commanded action with a first-order lag, the camera
-// image is rendered from the joint state and pushed every tick, the language tokens stay
-// fixed. It prints the routes of every new chunk and, at the end, the deadline
-// statistics. Exit status: 0 on success, 1 when an fp_* call fails (with its message),
-// 2 for bad arguments, 3 when the controller reports failed inferences.
-#include <failpatch.h>
+// patches it with that Residual Expert Bank (its kernels are printed; --bf16 runs the
+// patch in bf16). fp::Controller::create starts the inference thread (execute 25 steps
+// of each 50-step chunk, start the next inference LEAD_TICKS, default 10, ticks before
+// the boundary; --rt: SCHED_FIFO 80, pinned to CPU 1 when there are two or more, memory
+// locked, or a line saying why not and no real-time placement). The loop then runs at
+// 50 Hz for SECONDS (default 4) against a fake robot: each joint follows the commanded
+// action with a first-order lag, the camera image is rendered from the joint state and
+// pushed every tick, the language tokens stay fixed. It prints the routes of every new
+// chunk and, at the end, the deadline statistics. Exit status: 0 on success, 1 when a
+// failpatch call fails (with its message), 2 for bad arguments, 3 when the controller
+// reports failed inferences.
+#include <failpatch.hpp>
 
 #include <cctype>
 #include <chrono>
@@ -30,17 +34,6 @@
 namespace {
 
 using Clock = std::chrono::steady_clock;
-
-// Throws with fp_last_error() when an fp_* call fails.
-struct FpError : std::runtime_error {
-  using std::runtime_error::runtime_error;
-};
-void ok(fp_status status, const char *call) {
-  if (status != FP_STATUS_OK)
-    throw FpError(std::string(call) + " failed with status " + std::to_string(int(status)) +
-                  ": " + fp_last_error());
-}
-#define FP(call) ok((call), #call)
 
 // One observation input as policy.json describes it.
 struct Input {
@@ -169,51 +162,98 @@ void observe(const Robot &robot, std::vector<Input> &inputs) {
         std::memset(in.data.data(), 1, n);
         break;
       case FP_DTYPE_F16:
+      case FP_DTYPE_BF16:  // not an input dtype (read_manifest never yields it)
         std::memset(in.data.data(), 0, in.data.size());
         break;
     }
   }
 }
 
+// "REB: ..." with the REB's shape and the kernels chosen for this CPU.
+void print_reb(const fp::Reb &reb, bool bf16) {
+  const fp::RebInfo info = reb.info();
+  const char *stored = info.stored_dtype == FP_DTYPE_BF16  ? "bf16"
+                       : info.stored_dtype == FP_DTYPE_F16 ? "f16"
+                                                           : "f32";
+  std::printf("REB: d %zu, %zu experts of width %zu, stored %s; kernels f32 %s, bf16 %s; "
+              "patching in %s\n",
+              info.dims.hidden_dim, info.dims.num_experts, info.dims.expert_dim, stored,
+              info.kernel, info.bf16_kernel, bf16 ? "bf16" : "f32");
+}
+
 int run(int argc, char **argv) {
-  if (argc < 2 || argc > 5) {
-    std::fprintf(stderr, "usage: %s POLICY_DIR [REB|-] [SECONDS] [LEAD_TICKS]\n", argv[0]);
+  std::vector<std::string> args;
+  bool bf16 = false, rt = false, unknown = false;
+  for (int i = 1; i < argc; i++) {
+    const std::string a = argv[i];
+    if (a == "--bf16") bf16 = true;
+    else if (a == "--rt") rt = true;
+    else if (a.rfind("--", 0) == 0) unknown = true;
+    else args.push_back(a);
+  }
+  if (unknown || args.empty() || args.size() > 4) {
+    std::fprintf(stderr, "usage: %s POLICY_DIR [REB|-] [SECONDS] [LEAD_TICKS] [--bf16] [--rt]\n",
+                 argv[0]);
     return 2;
   }
-  const std::string policy_dir = argv[1];
-  const std::string reb_path = argc > 2 ? argv[2] : "-";
-  const double seconds = argc > 3 ? std::atof(argv[3]) : 4.0;
+  const std::string policy_dir = args[0];
+  const std::string reb_path = args.size() > 1 ? args[1] : "-";
+  const double seconds = args.size() > 2 ? std::atof(args[2].c_str()) : 4.0;
   if (!(seconds > 0)) {
     std::fprintf(stderr, "SECONDS must be positive\n");
     return 2;
   }
-  const long lead_ticks = argc > 4 ? std::atol(argv[4]) : 10;
+  const long lead_ticks = args.size() > 3 ? std::atol(args[3].c_str()) : 10;
   if (lead_ticks < 1) {
     std::fprintf(stderr, "LEAD_TICKS must be at least 1\n");
     return 2;
   }
-  std::printf("failpatch %s, policy %s, REB %s, %.1f s at 50 Hz\n", fp_version(),
+  fp::check_abi();  // this header against the library
+  std::printf("failpatch %s, policy %s, REB %s, %.1f s at 50 Hz\n", fp::version(),
               policy_dir.c_str(), reb_path == "-" ? "(none: base policy)" : reb_path.c_str(),
               seconds);
 
   Manifest manifest = read_manifest(policy_dir);
-  fp_reb *reb = nullptr;
-  if (reb_path != "-") FP(fp_reb_load(reb_path.c_str(), &reb));
+  fp::Reb reb;
+  if (reb_path != "-") {
+    reb = fp::Reb::load(reb_path);
+    print_reb(reb, bf16);
+  } else if (bf16) {
+    std::printf("--bf16: no REB, nothing to patch\n");
+  }
 
-  fp_controller_options options = fp_controller_options_default();
-  options.n_exec = 25;  // execute half of each 50-step chunk, then switch
-  options.lead = size_t(lead_ticks);  // start the next inference this many ticks early
-  if (options.n_exec > manifest.horizon) options.n_exec = manifest.horizon;
-  if (options.lead >= options.n_exec) options.lead = options.n_exec / 2;
-  fp_controller *controller = nullptr;
-  const fp_status created = fp_controller_new(policy_dir.c_str(), reb, &options, &controller);
-  fp_reb_free(reb);  // the controller keeps its own reference
-  ok(created, "fp_controller_new");
+  fp::ControllerOptions options;
+  size_t n_exec = 25;  // execute half of each 50-step chunk, then switch
+  size_t lead = size_t(lead_ticks);  // start the next inference this many ticks early
+  if (n_exec > manifest.horizon) n_exec = manifest.horizon;
+  if (lead >= n_exec) lead = n_exec / 2;
+  options.n_exec(n_exec).lead(lead).patcher(
+      fp::PatcherOptions().precision(bf16 ? fp::Precision::BF16 : fp::Precision::F32));
+  const int cpu = std::thread::hardware_concurrency() >= 2 ? 1 : -1;
+  if (rt) options.worker_priority(80).worker_cpu(cpu).lock_memory(true);
+  fp::Controller controller;
+  const fp::Reb *patch_with = reb ? &reb : nullptr;
+  fp::Status created =
+      fp::Controller::create(fp::nothrow, policy_dir.c_str(), patch_with, options, controller);
+  // FP_STATUS_PERMISSION: no CAP_SYS_NICE / RLIMIT_RTPRIO or CAP_IPC_LOCK. mlockall over
+  // a too small RLIMIT_MEMLOCK (ENOMEM) comes back as FP_STATUS_UNAVAILABLE today.
+  if (rt && (created.code() == FP_STATUS_PERMISSION || created.code() == FP_STATUS_UNAVAILABLE)) {
+    std::printf("rt: refused (%s: %s); running without real-time placement\n", created.name(),
+                created.message());
+    options.worker_priority(0).worker_cpu(-1).lock_memory(false);
+    created =
+        fp::Controller::create(fp::nothrow, policy_dir.c_str(), patch_with, options, controller);
+  } else if (rt && created) {
+    std::printf("rt: inference thread SCHED_FIFO 80 on %s, memory locked\n",
+                cpu >= 0 ? "CPU 1" : "any CPU");
+  }
+  if (!created) throw fp::Error(created);
+  reb = fp::Reb();  // the controller keeps its own reference
 
-  std::vector<fp_tensor> tensors;
+  std::vector<fp::Tensor> tensors;
   for (const Input &in : manifest.inputs)
-    tensors.push_back(fp_tensor{in.name.c_str(), in.dtype, in.shape.data(), in.shape.size(),
-                                in.data.data(), in.data.size()});
+    tensors.push_back(fp::tensor(in.name.c_str(), in.dtype, in.data.data(), in.data.size(),
+                                 in.shape));
 
   Robot robot(manifest.robot_dims);
   std::vector<float> action(manifest.robot_dims, 0.0f);
@@ -222,52 +262,50 @@ int run(int argc, char **argv) {
   long fresh = 0, held = 0, not_ready = 0, overruns = 0;
   uint64_t chunks_seen = 0;
   double worst_tick_us = 0;
+  // The 50 Hz loop uses the fp::nothrow form: no exceptions, no allocation in the wrapper.
+  auto failed = [](const fp::Status &st, const char *call) {
+    std::fprintf(stderr, "cpp_controller: %s failed with %s: %s\n", call, st.name(),
+                 st.message());
+    return 1;
+  };
   const auto start = Clock::now();
   auto next = start;
-  try {
-    for (long t = 0; t < ticks; t++) {
-      const auto tick_start = Clock::now();
-      observe(robot, manifest.inputs);
-      FP(fp_controller_push_observation(controller, tensors.data(), tensors.size()));
-      fp_tick_status status = FP_TICK_NOT_READY;
-      FP(fp_controller_tick(controller, action.data(), action.size(), &status));
-      if (status == FP_TICK_OK) fresh++;
-      else if (status == FP_TICK_HELD) held++;
-      else not_ready++;
-      if (status != FP_TICK_NOT_READY) robot.step(action.data(), 0.02);
+  for (long t = 0; t < ticks; t++) {
+    const auto tick_start = Clock::now();
+    observe(robot, manifest.inputs);
+    if (const fp::Status st = controller.push_observation(fp::nothrow, tensors); !st)
+      return failed(st, "push_observation");
+    fp_tick_status status = FP_TICK_NOT_READY;
+    if (const fp::Status st = controller.tick(fp::nothrow, action, status); !st)
+      return failed(st, "tick");
+    if (status == FP_TICK_OK) fresh++;
+    else if (status == FP_TICK_HELD) held++;
+    else not_ready++;
+    if (status != FP_TICK_NOT_READY) robot.step(action.data(), 0.02);
 
-      struct fp_controller_stats stats;
-      std::memset(&stats, 0, sizeof stats);
-      stats.struct_size = sizeof stats;
-      FP(fp_controller_stats(controller, &stats));
-      if (stats.chunks != chunks_seen) {
-        chunks_seen = stats.chunks;
-        std::printf("t=%6.2fs chunk %llu: routes [", std::chrono::duration<double>(
-                                                         tick_start - start).count(),
-                    static_cast<unsigned long long>(stats.chunks));
-        for (size_t i = 0; i < stats.last_routes_len; i++)
-          std::printf("%s%u", i ? " " : "", unsigned(stats.last_routes[i]));
-        std::printf("], q0 %+.3f, worst inference so far %.1f ms\n", robot.q[0],
-                    stats.worst_inference_ns / 1e6);
-      }
-      worst_tick_us = std::fmax(
-          worst_tick_us,
-          std::chrono::duration<double, std::micro>(Clock::now() - tick_start).count());
-      next += period;
-      if (Clock::now() > next) overruns++;  // the loop itself was late
-      std::this_thread::sleep_until(next);
+    fp::ControllerStats stats{};
+    if (const fp::Status st = controller.stats(fp::nothrow, stats); !st)
+      return failed(st, "stats");
+    if (stats.chunks != chunks_seen) {
+      chunks_seen = stats.chunks;
+      std::printf("t=%6.2fs chunk %llu: routes [", std::chrono::duration<double>(
+                                                       tick_start - start).count(),
+                  static_cast<unsigned long long>(stats.chunks));
+      for (size_t i = 0; i < stats.last_routes_len; i++)
+        std::printf("%s%u", i ? " " : "", unsigned(stats.last_routes[i]));
+      std::printf("], q0 %+.3f, worst inference so far %.1f ms\n", robot.q[0],
+                  stats.worst_inference_ns / 1e6);
     }
-  } catch (...) {
-    fp_controller_free(controller);
-    throw;
+    worst_tick_us = std::fmax(
+        worst_tick_us,
+        std::chrono::duration<double, std::micro>(Clock::now() - tick_start).count());
+    next += period;
+    if (Clock::now() > next) overruns++;  // the loop itself was late
+    std::this_thread::sleep_until(next);
   }
 
-  struct fp_controller_stats stats;
-  std::memset(&stats, 0, sizeof stats);
-  stats.struct_size = sizeof stats;
-  const fp_status got = fp_controller_stats(controller, &stats);
-  fp_controller_free(controller);
-  ok(got, "fp_controller_stats");
+  const fp::ControllerStats stats = controller.stats();
+  controller = fp::Controller();  // stops the inference thread
   std::printf(
       "ticks %llu (fresh %ld, held %ld, not ready %ld), chunks %llu, loop overruns %ld, worst "
       "tick %.0f us\n",
@@ -275,10 +313,11 @@ int run(int argc, char **argv) {
       static_cast<unsigned long long>(stats.chunks), overruns, worst_tick_us);
   std::printf("routes per denoising step:");
   for (size_t r = 0; r < 16; r++)
-    if (stats.routes[r]) std::printf(" %zu:%llu", r, static_cast<unsigned long long>(stats.routes[r]));
+    if (stats.routes[r])
+      std::printf(" %zu:%llu", r, static_cast<unsigned long long>(stats.routes[r]));
   std::printf("\n");
   std::printf("inference: worst %.1f ms (budget: lead %zu ticks = %zu ms)\n",
-              stats.worst_inference_ns / 1e6, options.lead, options.lead * 20);
+              stats.worst_inference_ns / 1e6, lead, lead * 20);
   std::printf("deadline: misses=%llu holds=%llu errors=%llu\n",
               static_cast<unsigned long long>(stats.misses),
               static_cast<unsigned long long>(stats.holds),
@@ -291,8 +330,8 @@ int run(int argc, char **argv) {
 int main(int argc, char **argv) {
   try {
     return run(argc, argv);
-  } catch (const FpError &e) {
-    std::fprintf(stderr, "cpp_controller: %s\n", e.what());
+  } catch (const fp::Error &e) {
+    std::fprintf(stderr, "cpp_controller: %s: %s\n", fp::status_name(e.status()), e.what());
     return 1;
   } catch (const std::exception &e) {
     std::fprintf(stderr, "cpp_controller: %s\n", e.what());
