@@ -414,6 +414,11 @@ class ControllerOptions {
     raw_.lock_memory = on;
     return *this;
   }
+  /// Hold /dev/cpu_dma_latency at 0 while the controller lives (faster wake-ups).
+  ControllerOptions &hold_cpu_dma_latency(bool on) noexcept {
+    raw_.hold_cpu_dma_latency = on;
+    return *this;
+  }
 
   /// The C struct to pass: `patcher` points into this object when patcher() was called.
   fp_controller_options c_struct() const noexcept {

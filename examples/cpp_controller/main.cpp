@@ -230,21 +230,22 @@ int run(int argc, char **argv) {
   options.n_exec(n_exec).lead(lead).patcher(
       fp::PatcherOptions().precision(bf16 ? fp::Precision::BF16 : fp::Precision::F32));
   const int cpu = std::thread::hardware_concurrency() >= 2 ? 1 : -1;
-  if (rt) options.worker_priority(80).worker_cpu(cpu).lock_memory(true);
+  if (rt) options.worker_priority(80).worker_cpu(cpu).lock_memory(true).hold_cpu_dma_latency(true);
   fp::Controller controller;
   const fp::Reb *patch_with = reb ? &reb : nullptr;
   fp::Status created =
       fp::Controller::create(fp::nothrow, policy_dir.c_str(), patch_with, options, controller);
-  // FP_STATUS_PERMISSION: no CAP_SYS_NICE / RLIMIT_RTPRIO or CAP_IPC_LOCK. mlockall over
-  // a too small RLIMIT_MEMLOCK (ENOMEM) comes back as FP_STATUS_UNAVAILABLE today.
+  // FP_STATUS_PERMISSION: no CAP_SYS_NICE / RLIMIT_RTPRIO, no CAP_IPC_LOCK or too small a
+  // RLIMIT_MEMLOCK, no write access to /dev/cpu_dma_latency; FP_STATUS_UNAVAILABLE: the
+  // OS lacks a setting (e.g. no /dev/cpu_dma_latency).
   if (rt && (created.code() == FP_STATUS_PERMISSION || created.code() == FP_STATUS_UNAVAILABLE)) {
     std::printf("rt: refused (%s: %s); running without real-time placement\n", created.name(),
                 created.message());
-    options.worker_priority(0).worker_cpu(-1).lock_memory(false);
+    options.worker_priority(0).worker_cpu(-1).lock_memory(false).hold_cpu_dma_latency(false);
     created =
         fp::Controller::create(fp::nothrow, policy_dir.c_str(), patch_with, options, controller);
   } else if (rt && created) {
-    std::printf("rt: inference thread SCHED_FIFO 80 on %s, memory locked\n",
+    std::printf("rt: inference thread SCHED_FIFO 80 on %s, memory locked, cpu_dma_latency 0\n",
                 cpu >= 0 ? "CPU 1" : "any CPU");
   }
   if (!created) throw fp::Error(created);

@@ -5,6 +5,11 @@
 //! (Null or one of K experts, Top-1), applies the expert residual and the frozen `W_v`,
 //! without allocating.
 
+// Unit tests share helpers with the integration tests (tests/common/), which name the
+// crate `failpatch`.
+#[cfg(test)]
+extern crate self as failpatch;
+
 pub mod backend;
 pub mod controller;
 pub mod export;

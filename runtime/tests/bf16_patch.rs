@@ -1,9 +1,14 @@
-//! `Precision::Bf16` against the f32 reference on the paper's shapes (H = 50, d = 1024,
-//! d_e = 704, K = 8, A = 32): same routes, `v` and `Z'` within a bf16-derived tolerance,
-//! and the AVX512-BF16 kernel against the portable bf16 fallback.
+//! `Precision::Bf16` on the paper's shapes (H = 50, d = 1024, d_e = 704, K = 8, A = 32):
+//! against an independent numpy emulation of bf16 GEMMs (tests/reference/reb_reference.py
+//! `--precision bf16`: bf16-rounded operands, exact sums) on the patch dZ itself; against
+//! the f32 path (same routes, dZ and v within a bf16-derived tolerance); and the
+//! AVX512-BF16 and AMX kernels against the portable bf16 fallback.
 
 #[path = "common/kernels.rs"]
 mod kernels;
+
+#[path = "../../tests/common/mod.rs"]
+mod common;
 
 use failpatch::kernels::Bf16Kernel;
 use failpatch::reb::InitOptions;
@@ -123,6 +128,75 @@ fn bf16_matches_f32_on_the_paper_shapes() {
     }
     for (name, (rel, max)) in ["dZ", "Z'", "v"].iter().zip(worst) {
         eprintln!("bf16 vs f32, worst over 4 inputs x 8 experts: {name}: relative Frobenius {rel:.2e}, max abs {max:.2e}");
+    }
+}
+
+#[test]
+fn bf16_matches_an_independent_numpy_emulation_on_the_patch() {
+    let dir = tempfile::tempdir().unwrap();
+    let reb_path = dir.path().join("paper.safetensors");
+    std::fs::write(&reb_path, InitOptions::default().to_bytes().unwrap()).unwrap();
+    let reb = Arc::new(Reb::load(&reb_path).unwrap());
+    let z = hidden_states(3);
+    let hidden_path = dir.path().join("hidden.safetensors");
+    let tensor = failpatch::tensor_file::OutTensor::f32("action_hidden", vec![H, D], &z);
+    failpatch::tensor_file::write(&hidden_path, &[tensor]).unwrap();
+    let reference = |route: u32, precision: &str| -> (Vec<f64>, Vec<f64>) {
+        let out = dir
+            .path()
+            .join(format!("ref_{precision}_{route}.safetensors"));
+        let path = |p: &std::path::Path| p.to_str().unwrap().to_string();
+        common::reference(&[
+            "patch",
+            "--reb",
+            &path(&reb_path),
+            "--hidden",
+            &path(&hidden_path),
+            "--out",
+            &path(&out),
+            "--precision",
+            precision,
+            "--route",
+            &route.to_string(),
+        ]);
+        let dz = common::read(&out, "patched_hidden")
+            .data
+            .iter()
+            .zip(&z)
+            .map(|(p, &z)| p - z as f64)
+            .collect();
+        (dz, common::read(&out, "action").data)
+    };
+    let rel = |got: &[f64], want: &[f64]| -> f64 {
+        let err: f64 = got.iter().zip(want).map(|(g, w)| (g - w).powi(2)).sum();
+        let norm: f64 = want.iter().map(|w| w * w).sum();
+        (err / norm).sqrt()
+    };
+    for route in [1, 4, 8] {
+        let (v, zp, _) = run(
+            &mut patcher(&reb, RouteMode::Expert(route), Precision::Bf16),
+            &z,
+        );
+        let dz: Vec<f64> = zp.iter().zip(&z).map(|(p, z)| (p - z) as f64).collect();
+        let v: Vec<f64> = v.iter().map(|&x| x as f64).collect();
+        let (dz_bf16, v_bf16) = reference(route, "bf16");
+        let (dz_f32, _) = reference(route, "f32");
+        let (to_bf16, to_f32) = (rel(&dz, &dz_bf16), rel(&dz, &dz_f32));
+        eprintln!("route {route}: dZ rel. error vs the numpy bf16 emulation {to_bf16:.2e}, vs exact f32 math {to_f32:.2e}; v vs emulation {:.2e}", rel(&v, &v_bf16));
+        // The emulation models what the kernel computes: only float32 summation order and
+        // rare bf16 rounding ties of the SwiGLU layer remain, far below bf16's own error.
+        assert!(
+            to_bf16 < 5e-4,
+            "route {route}: dZ vs the bf16 emulation {to_bf16:e}"
+        );
+        assert!(
+            to_bf16 * 10.0 < to_f32,
+            "route {route}: the bf16 path is not closer to the bf16 emulation ({to_bf16:e}) than to f32 ({to_f32:e})"
+        );
+        assert!(
+            rel(&v, &v_bf16) < 1e-4,
+            "route {route}: v vs the bf16 emulation"
+        );
     }
 }
 

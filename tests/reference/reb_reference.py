@@ -183,8 +183,19 @@ def silu(x):
     return x / (1.0 + np.exp(-x))
 
 
-def reference_patch(w, meta, Z, max_patch_norm=None):
-    """Reference patch in float64. w: decoded tensors {name: ndarray}; Z: [H,d] or [1,H,d]."""
+def bf16_round(x):
+    """float32 -> the nearest bfloat16 (round to nearest even), as float64."""
+    return bf16_bits_to_f32(f32_to_bf16_bits(np.asarray(x, dtype=np.float32))).astype(np.float64)
+
+
+def reference_patch(w, meta, Z, max_patch_norm=None, precision="f32", force_route=None):
+    """Reference patch in float64. w: decoded tensors {name: ndarray}; Z: [H,d] or [1,H,d].
+
+    precision "bf16" emulates bf16 expert GEMMs as a bf16 kernel computes them: Z, the
+    expert weights and the SwiGLU layer are rounded to bfloat16 (from their float32
+    values) and the products summed exactly (float64 here, float32 in a kernel); the
+    router, the residual add and action_proj stay full precision. force_route picks the
+    route instead of the router's Top-1 (probs are still the router's)."""
     Z = np.asarray(Z, dtype=np.float64)
     Z = Z.reshape(Z.shape[-2], Z.shape[-1])
     eps = float(meta.get("layer_norm_eps", "1e-5"))
@@ -197,11 +208,24 @@ def reference_patch(w, meta, Z, max_patch_norm=None):
     e = np.exp(logits - logits.max())
     probs = e / e.sum()
     route = int(np.argmax(probs))  # np.argmax returns the first (lowest) index on ties
+    if force_route is not None:
+        route = int(force_route)
     Zp = Z.copy()
     if route >= 1:
-        g = Z @ w[f"experts.{route}.gate.weight"].T
-        u = Z @ w[f"experts.{route}.up.weight"].T
-        dZ = (silu(g) * u) @ w[f"experts.{route}.down.weight"].T
+        gate = w[f"experts.{route}.gate.weight"]
+        up = w[f"experts.{route}.up.weight"]
+        down = w[f"experts.{route}.down.weight"]
+        if precision == "bf16":
+            Zb = bf16_round(Z)
+            g = Zb @ bf16_round(gate).T
+            u = Zb @ bf16_round(up).T
+            # the kernel forms the SwiGLU layer in float32, then rounds it to bf16
+            hidden = bf16_round((silu(g) * u).astype(np.float32))
+            dZ = hidden @ bf16_round(down).T
+        else:
+            g = Z @ gate.T
+            u = Z @ up.T
+            dZ = (silu(g) * u) @ down.T
         if max_patch_norm is not None:
             norms = np.linalg.norm(dZ, axis=1, keepdims=True)
             scale = np.minimum(1.0, max_patch_norm / np.maximum(norms, 1e-300))
@@ -309,10 +333,11 @@ def write_goldens(out):
     return index
 
 
-def patch_files(reb, hidden, out, max_patch_norm=None):
+def patch_files(reb, hidden, out, max_patch_norm=None, precision="f32", force_route=None):
     w, meta = read_safetensors(reb)
     hz, _ = read_safetensors(hidden)
-    res = reference_patch(w, meta, hz["action_hidden"], max_patch_norm=max_patch_norm)
+    res = reference_patch(w, meta, hz["action_hidden"], max_patch_norm=max_patch_norm,
+                          precision=precision, force_route=force_route)
     write_safetensors(out, expected_tensors(res), {"source": "tests/reference/reb_reference.py"})
     return res
 
@@ -327,12 +352,15 @@ def main(argv=None):
     p.add_argument("--hidden", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--max-patch-norm", type=float, default=None)
+    p.add_argument("--precision", choices=["f32", "bf16"], default="f32",
+                   help="bf16: emulate bf16 expert GEMMs (bf16 operands, exact sums)")
+    p.add_argument("--route", type=int, default=None, help="force this route")
     a = ap.parse_args(argv)
     if a.cmd == "goldens":
         idx = write_goldens(a.out)
         print(f"wrote {len(idx)} cases to {a.out}")
     else:
-        res = patch_files(a.reb, a.hidden, a.out, a.max_patch_norm)
+        res = patch_files(a.reb, a.hidden, a.out, a.max_patch_norm, a.precision, a.route)
         print(f"route {res['route']}")
     return 0
 

@@ -262,6 +262,10 @@ pub fn silu(g: f32) -> f32 {
 }
 
 #[cfg(test)]
+#[path = "../../tests/common/kernels.rs"]
+mod test_kernels;
+
+#[cfg(test)]
 mod tests {
     use super::*;
 
@@ -284,11 +288,9 @@ mod tests {
         y
     }
 
+    /// The f32 kernels this CPU runs, announced (FAILPATCH_REQUIRE_KERNELS applies).
     fn kernels() -> Vec<Kernel> {
-        [Kernel::Avx512, Kernel::Avx2, Kernel::Portable]
-            .into_iter()
-            .filter(|k| k.is_supported())
-            .collect()
+        super::test_kernels::f32_kernels("kernels unit tests")
     }
 
     #[test]
@@ -349,15 +351,14 @@ mod tests {
         }
     }
 
+    /// The bf16 kernels this CPU runs, announced (FAILPATCH_REQUIRE_KERNELS applies).
     fn bf16_kernels() -> Vec<Bf16Kernel> {
-        [
+        let all = [
             Bf16Kernel::Amx,
             Bf16Kernel::Avx512Bf16,
             Bf16Kernel::Portable,
-        ]
-        .into_iter()
-        .filter(|k| k.is_supported())
-        .collect()
+        ];
+        super::test_kernels::bf16_kernels("kernels unit tests", &all)
     }
 
     fn round_bf16(v: &[f32]) -> Vec<f32> {
