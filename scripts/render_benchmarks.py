@@ -46,9 +46,28 @@ def table(rows, out, plot_dir):
         )
 
 
+def placement(settings):
+    """How a run was placed: "" for a plain run, else e.g. "load 1, rt"."""
+    parts = []
+    if settings.get("load"):
+        parts.append(f"load {settings['load']}")
+    if settings.get("rt"):
+        parts.append("rt")
+    return ", ".join(parts)
+
+
 def main():
     command, out_path, runs = sys.argv[1], sys.argv[2], sys.argv[3:]
     docs = [json.load(open(p)) for p in runs]
+    # Rows of runs under interference or real-time placement say so in their label and
+    # carry the run's placement; the plain runs come first, so find() picks them.
+    for d in docs:
+        where = placement(d.get("settings", {}))
+        for r in d["results"]:
+            r.setdefault("rt", d.get("settings", {}).get("rt", False))
+            r.setdefault("load", d.get("settings", {}).get("load", 0))
+            if where and "label" in r:
+                r["label"] = f"{r['label']} [{where}]"
     rows = [r for d in docs for r in d["results"]]
     m = docs[0]["machine"]
     s = docs[0]["settings"]
@@ -138,7 +157,19 @@ def main():
     shm = find(rows, scenario="shm-roundtrip", transport="shm", metric="transport", route_class="null")
     if shm:
         checks.append(("shm round trip p99 under 25 us, compute excluded (Null route)", fmt_us(shm["p99_us"]), shm["p99_us"] < 25))
-    ctl = find(rows, scenario="controller", metric="tick")
+    ctl = find(rows, scenario="controller", metric="tick", load=0, rt=False) or find(
+        rows, scenario="controller", metric="tick")
+    loaded = [r for r in rows if r.get("scenario") == "controller" and r.get("metric") == "tick"
+              and r.get("load")]
+    for r in loaded:
+        checks.append((f"controller with {r['load']} busy process(es){' and rt' if r.get('rt') else ''}: "
+                       f"{r.get('ticks')} ticks at 50 Hz without a miss",
+                       f"{r.get('misses')} tick misses, {r.get('overruns')} overruns, {r.get('chunk_misses')} chunk misses",
+                       r.get("misses") == 0 and r.get("chunk_misses") == 0))
+    for r in rows:
+        if r.get("rt") and r.get("scenario") in ("patch-null", "patch-expert"):
+            checks.append((f"{r['scenario']} under rt (load {r.get('load')}): p99.9 within 1.3x p50",
+                           ratio(r["p999_us"], r["p50_us"]), r["p999_us"] <= 1.3 * r["p50_us"]))
     if ctl:
         checks.append((f"controller: {ctl.get('ticks')} ticks at 50 Hz without a deadline miss",
                        f"{ctl.get('misses')} tick misses, {ctl.get('overruns')} overruns, {ctl.get('chunk_misses')} chunk misses, "
@@ -148,6 +179,26 @@ def main():
     for name, value, met in checks:
         out.append(f"| {name} | {value} | {'yes' if met else '**no**'} |")
     out.append("")
+
+    # The controller with and without real-time placement under interference.
+    ctl_runs = [r for r in rows if r.get("scenario") == "controller" and r.get("metric") == "tick"]
+    if len(ctl_runs) > 1:
+        out += ["## The controller under interference, with and without real-time placement", "",
+                "`--load N`: N busy processes at normal priority for the whole run; `--rt`: the control",
+                "loop SCHED_FIFO 80 on CPU 0 with memory locked and /dev/cpu_dma_latency held at 0, the",
+                "inference thread SCHED_FIFO 70 on the last CPU.", ""]
+        out.append("| run | tick p50 / p99.9 / max | p99.9 / p50 | wake-up p99.9 / max | loop overruns | chunk misses | worst inference | lead, margin |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for r in ctl_runs:
+            wake = find(rows, scenario="controller", metric="wake_lateness", load=r.get("load"), rt=r.get("rt"))
+            margin = r.get("margin_us")
+            out.append(
+                f"| {placement({'load': r.get('load'), 'rt': r.get('rt')}) or 'plain'} | "
+                f"{fmt_us(r['p50_us'])} / {fmt_us(r['p999_us'])} / {fmt_us(r['max_us'])} | {ratio(r['p999_us'], r['p50_us'])} | "
+                f"{fmt_us(wake['p999_us']) if wake else '-'} / {fmt_us(wake['max_us']) if wake else '-'} | "
+                f"{r.get('overruns')} | {r.get('chunk_misses')} | {fmt_us(r.get('worst_inference_us'))} | "
+                f"{r.get('lead_used', r.get('lead'))} ticks, {fmt_us(margin) if margin is not None else '-'} |")
+        out.append("")
 
     out += ["## Every row", ""]
     scenarios = []
