@@ -2,41 +2,45 @@
 """Independent float64 numpy reference for the FailPatch training objective
 (Preserve - Redirect - Trust), used by trainer/tests/loss_reference.rs.
 
-Written from docs/method.md ("Training"), docs/contracts/1-reb-weights.md and the
-conventions stated in the `//!` module doc of trainer/src/loss.rs only (no function body of
-the trainer was read). Depends on numpy and the standard library.
+Written from the paper's equations as issue 16 and docs/method.md ("Training") state them,
+docs/contracts/1-reb-weights.md and the conventions stated in the `//!` module doc of
+trainer/src/loss.rs only (no function body of the trainer was read). Depends on numpy and
+the standard library.
 
 Model (float64, from the values exactly as stored in the f32 files):
     h        = mean_t Z_t                                       (Z is [H, d])
     LN(h)    = (h - mean h) / sqrt(var h + eps) * g + beta      (biased variance, eps from file)
-    logits   = W_r LN(h) + b_r,  p = softmax(logits)            (K+1 routes, 0 = Null)
-               Null disabled: logit 0 masked, p_0 = 0, p_{1..K} = softmax(logits_{1..K})
+    logits   = W_r LN(h) + b_r,  p = softmax(logits)            (K+1 routes, 0 = Null; never masked)
     dh_k,t   = s * W_down,k [SiLU(W_gate,k Z_t) * (W_up,k Z_t)]  (s = residual_scale), dh_0 = 0
     r2_k     = mean_t ||dh_k,t||^2
     c_k      = mean_t (Z_t + dh_k,t)                            (patched chunk representation)
     log p    = ln(max(p, 1e-6))
 
-Terms (batch means over chunks):
-    demo:     l_k = mean_t ||W_v (Z_t + dh_k,t) + b_v - u_t||^2, k = 0..K (1..K when Null off)
-              w = softmax(-l / T_d);  L_expert = sum_k w_k l_k
-              target = onehot(Null) if no k >= 1 has l_k < l_0 (Null on) else w
-              CE = -sum_k target_k log p_k; class = argmax target (ties -> lowest index)
+Terms (batch means over the chunks of each branch), the paper's equations:
+    demo:     l_k = mean_t ||W_v (Z_t + dh_k,t) + b_v - u_t||^2, k = 0..K (l_0: frozen output)
+              w_k = exp(-l_k/T_d) / sum_{j=1..K} exp(-l_j/T_d), k = 1..K (Null never enters w)
+              L_expert = sum_{k=1..K} w_k l_k
+              q_0 = 1[min_{k>=1} l_k >= l_0]  (forced to 0 during warm-up), q_k = (1 - q_0) w_k
+              CE = -sum_{k=0..K} q_k log p_k; class = argmax q (ties -> lowest index)
               L_router_demo = (1/B) sum_b B/(C n_class(b)) CE_b
-    preserve: -log p_0 (Null on only) + sum_{k>=1} p_k r2_k
+    preserve: -log p_0 + sum_{k>=1} p_k r2_k                    (at every step)
     redirect: d(x, s) = || x/||x|| - s ||;  gain_k = d(h,s) - d(c_k,s)
               a_k = gain_k - lambda_u r2_k (k >= 1)
-              q = onehot(Null) if max_k a_k <= m (Null on) else [0, softmax(a / T)]
+              q = onehot(Null) if max_k a_k <= m else [0, softmax(a / T)]   (at every step)
               L_R = -sum_k q_k log p_k + lambda_r sum_{k>=1} q_k [m_r - gain_k]_+
     trust:    L_T = sum_{k>=1} q_k r2_k
     total:    L_expert + lambda_rd L_rd + lambda_P L_P + lambda_R L_R + lambda_T L_T
+
+Schedule of the paper's run (for the cases given by a step): 30k steps, warm-up (no Null in
+the demo target) for steps 0..4999, T_d linear from 1.0 at step 0 to 0.2 at the last step.
 
 CLI:
     python trainer_loss_reference.py fixture --out DIR
         writes DIR/reb.safetensors (contract 1, with action_proj), DIR/batch.safetensors
         (demo_hidden, demo_target, plus_hidden, minus_hidden, minus_prototypes) and
         DIR/expected.json (the cases, their terms and their branch counts).
-    python trainer_loss_reference.py losses --dir DIR [--null-enabled 0|1]
-        [--demo-temperature T] [--weights JSON]
+    python trainer_loss_reference.py losses --dir DIR [--demo-null-target 0|1]
+        [--demo-temperature T | --step N] [--weights JSON]
         prints the terms and branches of one case, recomputed from the files.
 """
 import argparse
@@ -75,13 +79,28 @@ CUSTOM_WEIGHTS = {
     "gain_margin": 0.2,
 }
 
-# (name, weights, demo temperature T_d, null enabled)
+# The paper's run: 30k steps, the first 5k without Null in the demo router target, T_d
+# annealed 1.0 -> 0.2 (linearly, reaching 0.2 at the last step).
+PAPER_STEPS = 30_000
+PAPER_WARMUP = 5_000
+PAPER_TD = (1.0, 0.2)
+
+
+def paper_schedule(step):
+    """-> (T_d, whether the demo router target may be Null) at 0-based `step`."""
+    start, end = PAPER_TD
+    td = start + (end - start) * step / (PAPER_STEPS - 1)
+    return td, step >= PAPER_WARMUP
+
+
+# (name, weights, demo temperature T_d, Null allowed in the demo target, step or None)
 CASES = [
-    ("default_null_on", DEFAULT_WEIGHTS, 1.0, True),
-    ("default_null_off", DEFAULT_WEIGHTS, 1.0, False),
-    ("custom_null_on", CUSTOM_WEIGHTS, 0.2, True),
-    ("custom_null_off", CUSTOM_WEIGHTS, 0.5, False),
-]
+    ("default_after_warmup", DEFAULT_WEIGHTS, 1.0, True, None),
+    ("default_warmup", DEFAULT_WEIGHTS, 1.0, False, None),
+    ("custom_after_warmup", CUSTOM_WEIGHTS, 0.2, True, None),
+    ("custom_warmup", CUSTOM_WEIGHTS, 0.5, False, None),
+] + [(f"paper_step_{n}", DEFAULT_WEIGHTS, *paper_schedule(n), n)
+     for n in (0, PAPER_WARMUP - 1, PAPER_WARMUP, PAPER_STEPS - 1)]
 
 # Shapes of the fixture.
 D, DE, K, A, H = 8, 6, 3, 3, 4
@@ -153,19 +172,15 @@ class Reb:
         self.eps = float(meta.get("layer_norm_eps", "1e-5"))
         self.scale = float(meta.get("residual_scale", "1.0"))
 
-    def probs(self, z, null_enabled):
-        """z [B, H, d] -> p [B, K+1]."""
+    def probs(self, z):
+        """z [B, H, d] -> p [B, K+1] (softmax over every route, Null included)."""
         h = z.mean(axis=1)
         mu = h.mean(axis=1, keepdims=True)
         var = ((h - mu) ** 2).mean(axis=1, keepdims=True)
         n = (h - mu) / np.sqrt(var + self.eps) * self.ln_w + self.ln_b
         logits = n @ self.w_r.T + self.b_r
-        p = np.zeros_like(logits)
-        lo = 0 if null_enabled else 1
-        x = logits[:, lo:]
-        x = np.exp(x - x.max(axis=1, keepdims=True))
-        p[:, lo:] = x / x.sum(axis=1, keepdims=True)
-        return p
+        x = np.exp(logits - logits.max(axis=1, keepdims=True))
+        return x / x.sum(axis=1, keepdims=True)
 
     def residuals(self, z):
         """z [B, H, d] -> dh [K+1, B, H, d] with dh[0] = 0."""
@@ -202,57 +217,53 @@ def unit_dist(x, s):
 
 
 # ---------------------------------------------------------------- the terms
-def demo_terms(reb, z, u, td, null_enabled):
+def demo_terms(reb, z, u, td, demo_null_target):
+    """The paper's demo branch: expert weights over k = 1..K, router target with q_0."""
     bsz = z.shape[0]
-    p = reb.probs(z, null_enabled)
-    dh = reb.residuals(z)
-    lo = 0 if null_enabled else 1
-    expert, ce, targets, info = [], [], [], []
-    for b in range(bsz):
-        l = np.array([np.mean(np.sum((reb.project(z[b] + dh[k, b]) - u[b]) ** 2, axis=1))
-                      for k in range(reb.k + 1)])
-        w = np.zeros(reb.k + 1)
-        w[lo:] = softmax(-l[lo:] / td)
-        expert.append(float(np.sum(w[lo:] * l[lo:])))
-        null_target = null_enabled and not np.any(l[1:] < l[0])
-        t = np.eye(reb.k + 1)[0] if null_target else w
-        targets.append(t)
-        ce.append(float(-np.sum(t * logp(p[b]))))
-        # robustness of the decisions against f32 noise
-        if null_enabled:
-            gap = float(np.min(l[1:]) - l[0])
-            assert abs(gap) > DECISION_GAP, f"demo chunk {b}: l_k - l_0 = {gap} too close"
-        if not null_target:
-            srt = np.sort(t)[::-1]
-            assert srt[0] - srt[1] > 1e-5, f"demo chunk {b}: target argmax tie {srt}"
-        info.append({"null_target": bool(null_target), "class": first_argmax(t), "l": l.tolist()})
-    classes = [first_argmax(t) for t in targets]
+    p = reb.probs(z)
+    dh = reb.residuals(z)                                      # [K+1, B, H, d], dh[0] = 0
+    v = reb.project(z[None] + dh)                              # [K+1, B, H, A]
+    l_all = np.mean(np.sum((v - u[None]) ** 2, axis=3), axis=2).T  # [B, K+1]
+    l0, l = l_all[:, 0], l_all[:, 1:]                          # frozen output, experts
+    e = np.exp(-(l - l.min(axis=1, keepdims=True)) / td)
+    w = e / e.sum(axis=1, keepdims=True)                       # [B, K], sums to 1 over experts
+    l_expert = np.sum(w * l, axis=1)
+    q0 = (l.min(axis=1) >= l0).astype(np.float64)
+    if not demo_null_target:
+        q0[:] = 0.0
+    q = np.concatenate([q0[:, None], (1.0 - q0)[:, None] * w], axis=1)  # [B, K+1]
+    ce = -np.sum(q * logp(p), axis=1)
+    classes = [first_argmax(row) for row in q]
     counts = {c: classes.count(c) for c in set(classes)}
-    cw = [bsz / (len(counts) * counts[c]) for c in classes]
-    router = float(np.sum(np.array(cw) * np.array(ce)) / bsz)
+    balance = np.array([bsz / (len(counts) * counts[c]) for c in classes])
+    router = float(np.sum(balance * ce) / bsz)
+    # Robustness of the decisions against the f32 arithmetic of the Rust side.
+    for b in range(bsz):
+        gap = float(l[b].min() - l0[b])
+        assert abs(gap) > DECISION_GAP, f"demo chunk {b}: min l_k - l_0 = {gap} too close"
+        srt = np.sort(q[b])[::-1]
+        assert srt[0] - srt[1] > 1e-5, f"demo chunk {b}: target argmax tie {srt}"
     branches = {
-        "demo_null_targets": sum(1 for i in info if i["null_target"]),
-        "demo_w_targets": sum(1 for i in info if not i["null_target"]),
+        "demo_null_targets": int(q0.sum()),
+        "demo_w_targets": int(bsz - q0.sum()),
         "demo_classes": len(counts),
         "demo_class_counts": {str(c): n for c, n in sorted(counts.items())},
     }
-    return float(np.mean(expert)), router, branches
+    return float(np.mean(l_expert)), router, branches
 
 
-def preserve_term(reb, z, null_enabled):
-    p = reb.probs(z, null_enabled)
+def preserve_term(reb, z):
+    p = reb.probs(z)
     dh = reb.residuals(z)
     r2 = np.mean(np.sum(dh ** 2, axis=3), axis=2).T  # [B, K+1]
-    per = np.sum(p[:, 1:] * r2[:, 1:], axis=1)
-    if null_enabled:
-        per = per - logp(p[:, 0])
-    clamped = int(np.sum(p[:, 0] < PROB_FLOOR)) if null_enabled else 0
+    per = np.sum(p[:, 1:] * r2[:, 1:], axis=1) - logp(p[:, 0])
+    clamped = int(np.sum(p[:, 0] < PROB_FLOOR))
     return float(np.mean(per)), {"plus_p0_clamped": clamped}
 
 
-def redirect_trust_terms(reb, z, protos, weights, null_enabled):
+def redirect_trust_terms(reb, z, protos, weights):
     bsz = z.shape[0]
-    p = reb.probs(z, null_enabled)
+    p = reb.probs(z)
     dh = reb.residuals(z)
     r2 = np.mean(np.sum(dh ** 2, axis=3), axis=2).T  # [B, K+1]
     m, t = weights["null_margin"], weights["temperature"]
@@ -267,9 +278,8 @@ def redirect_trust_terms(reb, z, protos, weights, null_enabled):
                          for k in range(1, reb.k + 1)])
         a = gain - lam_u * r2[b, 1:]
         q = np.zeros(reb.k + 1)
-        if null_enabled:
-            assert abs(a.max() - m) > DECISION_GAP, f"minus chunk {b}: max a = {a.max()} ~ m"
-        if null_enabled and a.max() <= m:
+        assert abs(a.max() - m) > DECISION_GAP, f"minus chunk {b}: max a = {a.max()} ~ m"
+        if a.max() <= m:
             q[0] = 1.0
             q_null += 1
         else:
@@ -290,12 +300,12 @@ def redirect_trust_terms(reb, z, protos, weights, null_enabled):
     return float(np.mean(redirect)), float(np.mean(trust)), branches
 
 
-def all_terms(reb, batch, weights, td, null_enabled):
+def all_terms(reb, batch, weights, td, demo_null_target):
     expert, router, b1 = demo_terms(reb, batch["demo_hidden"], batch["demo_target"], td,
-                                    null_enabled)
-    preserve, b2 = preserve_term(reb, batch["plus_hidden"], null_enabled)
+                                    demo_null_target)
+    preserve, b2 = preserve_term(reb, batch["plus_hidden"])
     redirect, trust, b3 = redirect_trust_terms(reb, batch["minus_hidden"],
-                                               batch["minus_prototypes"], weights, null_enabled)
+                                               batch["minus_prototypes"], weights)
     total = (expert + weights["lambda_rd"] * router + weights["lambda_p"] * preserve
              + weights["lambda_r"] * redirect + weights["lambda_t"] * trust)
     terms = {"expert": expert, "router_demo": router, "preserve": preserve,
@@ -372,19 +382,22 @@ def make_fixture(out):
         "demo_hidden": demo_z, "demo_target": demo_u, "plus_hidden": plus_z,
         "minus_hidden": minus_z, "minus_prototypes": protos})
     cases = []
-    for name, weights, td, null_enabled in CASES:
-        terms, branches = compute(out, weights, td, null_enabled)
-        cases.append({"name": name, "weights": weights, "demo_temperature": td,
-                      "null_enabled": null_enabled, "terms": terms, "branches": branches})
+    for name, weights, td, demo_null_target, step in CASES:
+        terms, branches = compute(out, weights, td, demo_null_target)
+        case = {"name": name, "weights": weights, "demo_temperature": td,
+                "demo_null_target": demo_null_target, "terms": terms, "branches": branches}
+        if step is not None:
+            case["step"] = step
+        cases.append(case)
     with open(os.path.join(out, "expected.json"), "w") as f:
         json.dump({"cases": cases}, f, indent=1)
     return cases
 
 
-def compute(directory, weights, td, null_enabled):
+def compute(directory, weights, td, demo_null_target):
     reb = Reb(*read_safetensors(os.path.join(directory, "reb.safetensors")))
     batch, _ = read_safetensors(os.path.join(directory, "batch.safetensors"))
-    return all_terms(reb, batch, weights, td, null_enabled)
+    return all_terms(reb, batch, weights, td, demo_null_target)
 
 
 def main(argv=None):
@@ -394,8 +407,10 @@ def main(argv=None):
     fx.add_argument("--out", required=True)
     ls = sub.add_parser("losses")
     ls.add_argument("--dir", required=True)
-    ls.add_argument("--null-enabled", type=int, default=1)
+    ls.add_argument("--demo-null-target", type=int, default=1)
     ls.add_argument("--demo-temperature", type=float, default=1.0)
+    ls.add_argument("--step", type=int, default=None,
+                    help="take T_d and the warm-up from the paper's schedule at this step")
     ls.add_argument("--weights", default=None, help="JSON object overriding the defaults")
     args = ap.parse_args(argv)
     if args.cmd == "fixture":
@@ -406,8 +421,10 @@ def main(argv=None):
         weights = dict(DEFAULT_WEIGHTS)
         if args.weights:
             weights.update(json.loads(args.weights))
-        terms, branches = compute(args.dir, weights, args.demo_temperature,
-                                  bool(args.null_enabled))
+        td, demo_null_target = args.demo_temperature, bool(args.demo_null_target)
+        if args.step is not None:
+            td, demo_null_target = paper_schedule(args.step)
+        terms, branches = compute(args.dir, weights, td, demo_null_target)
         json.dump({"terms": terms, "branches": branches}, sys.stdout, indent=1)
         print()
 

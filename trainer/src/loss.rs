@@ -3,18 +3,23 @@
 //! Conventions, for one chunk with rows `Z_t` (t = 1..H) and expert residuals
 //! `dh_k = s * dZ_k` (k = 1..K; the Null route k = 0 has `dh_0 = 0`):
 //! - `||dh_k||^2` is the per-row squared l2 norm averaged over the H rows;
-//! - candidate action loss `l_k = mean_t ||W_v (Z_t + dh_k,t) + b_v - u_t||^2`;
+//! - candidate action loss `l_k = mean_t ||W_v (Z_t + dh_k,t) + b_v - u_t||^2`, so `l_0` is
+//!   the frozen policy's own loss;
 //! - the chunk representation is the row mean, and `d(x, s) = || x / ||x|| - s ||` is the
 //!   Euclidean distance of the l2-normalised representation to the local success
 //!   prototype s (a median of normalised chunks); `c_k` is the patched chunk;
+//! - `p = softmax(logits)` over all K+1 routes (the Null route is never masked);
 //! - `log p` is `ln(max(p, 1e-6))` (the clamp of the defaults table; `prob_floor`).
 //!
-//! Terms (batch means):
-//! - `L_expert = sum_k w_k l_k`, `w = softmax_k(-l / T_d)`, detached;
-//! - `L_router_demo`: cross-entropy of `p` against the target Null (one-hot) when no expert
-//!   has `l_k < l_0`, else `w`; class-balanced: each chunk is weighted by
-//!   `B / (C * n_c)` where c is its target class (argmax), n_c the chunks of that class in
-//!   the batch and C the number of classes present;
+//! Terms (batch means over the chunks of each branch):
+//! - demo weights over the experts only (Null never enters them), detached:
+//!   `w_k = exp(-l_k/T_d) / sum_{j=1..K} exp(-l_j/T_d)`, k = 1..K;
+//! - `L_expert = sum_{k=1..K} w_k l_k`;
+//! - `L_router_demo`: cross-entropy of `p` against the target `q_0 = 1[min_{k>=1} l_k >= l_0]`,
+//!   `q_k = (1 - q_0) w_k` (k >= 1), so the target is one-hot Null when no expert beats the
+//!   frozen output and `w` (no Null mass) otherwise; class-balanced: each chunk is weighted
+//!   by `B / (C * n_c)` where c is its target class (argmax, ties to the lowest index),
+//!   n_c the chunks of that class in the batch and C the number of classes present;
 //! - `L_P = -log p_0 + sum_{k>=1} p_k ||dh_k||^2` on H+;
 //! - utility `a_k = d(h,s) - d(c_k,s) - lambda_u ||dh_k||^2` (k >= 1); target `q` = Null
 //!   when `max_k a_k <= m`, else `softmax(a / T)` over the experts (detached);
@@ -22,9 +27,10 @@
 //! - `L_T = sum_{k>=1} q_k ||dh_k||^2` on H-;
 //! - total `L_expert + lambda_rd L_router_demo + lambda_P L_P + lambda_R L_R + lambda_T L_T`.
 //!
-//! While the Null route is disabled (the first steps of training), the router's Null
-//! logit is masked out (`p_0 = 0`), the demo weights, the demo target and `q` range over the
-//! experts only, and Preserve keeps only its `sum_k p_k ||dh_k||^2` part.
+//! Warm-up (the first 5k of 30k steps, [`StepSchedule::demo_null_target`] false): only the
+//! demo router target leaves Null out (`q_0 = 0`, the target is `w` over the experts).
+//! Preserve (with `-log p_0`), Redirect (with its Null target) and Trust are unchanged from
+//! step 0, and the router's Null logit is never masked.
 
 use crate::model::{ModelError, TrainableReb};
 use candle_core::{Device, Tensor, D};
@@ -33,8 +39,6 @@ use candle_core::{Device, Tensor, D};
 pub const PROB_FLOOR: f64 = 1e-6;
 /// Added under square roots of norms so that a zero vector has a gradient.
 const NORM_EPS: f64 = 1e-12;
-/// Logit given to the Null route while it is disabled.
-const MASKED_LOGIT: f32 = -1e9;
 
 /// The weights and constants of the objective (the defaults table of docs/method.md).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -83,8 +87,10 @@ impl Default for LossWeights {
 pub struct StepSchedule {
     /// T_d, the temperature of the demo weights.
     pub demo_temperature: f64,
-    /// Whether the Null route may be chosen (false during warm-up).
-    pub null_enabled: bool,
+    /// Whether the demo router target may be Null (`q_0 = 1[min_{k>=1} l_k >= l_0]`); false
+    /// during warm-up, when `q_0 = 0` and the target is `w` over the experts. No other term
+    /// depends on it.
+    pub demo_null_target: bool,
 }
 
 /// A batch of demonstration chunks.
@@ -141,20 +147,9 @@ struct Routed {
     residual_sq: Tensor,
 }
 
-fn route(
-    model: &TrainableReb,
-    z: &Tensor,
-    null_enabled: bool,
-    prob_floor: f64,
-) -> Result<Routed, ModelError> {
+fn route(model: &TrainableReb, z: &Tensor, prob_floor: f64) -> Result<Routed, ModelError> {
     let pooled = z.mean(1)?;
-    let mut logits = model.router_logits(&pooled)?;
-    if !null_enabled {
-        let k = model.shape.experts;
-        let mut mask = vec![0f32; k + 1];
-        mask[0] = MASKED_LOGIT;
-        logits = logits.broadcast_add(&Tensor::from_vec(mask, k + 1, model.device())?)?;
-    }
+    let logits = model.router_logits(&pooled)?;
     // (`softmax_last_dim` has no backward pass; this one is made of differentiable ops.)
     let probs = candle_nn::ops::softmax(&logits, D::Minus1)?;
     let log_probs = probs.clamp(prob_floor, 1.0)?.log()?;
@@ -171,19 +166,10 @@ fn route(
     })
 }
 
-/// Row-wise softmax of plain values over the entries where `allowed` is true.
-fn softmax_masked(values: &[f64], allowed: impl Fn(usize) -> bool) -> Vec<f64> {
-    let max = values
-        .iter()
-        .enumerate()
-        .filter(|(k, _)| allowed(*k))
-        .map(|(_, v)| *v)
-        .fold(f64::NEG_INFINITY, f64::max);
-    let e: Vec<f64> = values
-        .iter()
-        .enumerate()
-        .map(|(k, v)| if allowed(k) { (v - max).exp() } else { 0.0 })
-        .collect();
+/// Softmax of plain values.
+fn softmax(values: &[f64]) -> Vec<f64> {
+    let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = values.iter().map(|v| (v - max).exp()).collect();
     let sum: f64 = e.iter().sum();
     e.into_iter().map(|x| x / sum).collect()
 }
@@ -209,13 +195,9 @@ pub fn demo_terms(
     weights: &LossWeights,
     schedule: StepSchedule,
 ) -> Result<(Tensor, Tensor), ModelError> {
-    let routed = route(
-        model,
-        &batch.hidden,
-        schedule.null_enabled,
-        weights.prob_floor,
-    )?;
+    let routed = route(model, &batch.hidden, weights.prob_floor)?;
     let device = model.device();
+    let k = model.shape.experts;
     let action_loss = |x: &Tensor| -> Result<Tensor, ModelError> {
         let v = model.project(x)?;
         Ok((v - &batch.target)?
@@ -224,37 +206,43 @@ pub fn demo_terms(
             .mean(D::Minus1)?
             .unsqueeze(1)?)
     };
-    let mut losses = vec![action_loss(&batch.hidden)?];
+    // The frozen output's loss l_0 only decides the router target; it is a constant.
+    let base = rows(&action_loss(&batch.hidden)?)?;
+    let mut expert_losses = Vec::with_capacity(k);
     for r in &routed.residuals {
-        losses.push(action_loss(&(&batch.hidden + r)?)?);
+        expert_losses.push(action_loss(&(&batch.hidden + r)?)?);
     }
-    let losses = Tensor::cat(&losses, 1)?; // [B, K+1]
-    let values = rows(&losses)?;
-    let null_ok = schedule.null_enabled;
-    let weights: Vec<Vec<f64>> = values
+    let expert_losses = Tensor::cat(&expert_losses, 1)?; // [B, K], l_1..l_K
+    let values = rows(&expert_losses)?;
+    // w over the experts only.
+    let w: Vec<Vec<f64>> = values
         .iter()
         .map(|l| {
-            let scaled: Vec<f64> = l.iter().map(|v| -v / schedule.demo_temperature).collect();
-            softmax_masked(&scaled, |k| k > 0 || null_ok)
+            softmax(
+                &l.iter()
+                    .map(|v| -v / schedule.demo_temperature)
+                    .collect::<Vec<_>>(),
+            )
         })
         .collect();
     let targets: Vec<Vec<f64>> = values
         .iter()
-        .zip(&weights)
-        .map(|(l, w)| {
-            let best_expert = l[1..].iter().copied().fold(f64::INFINITY, f64::min);
-            if null_ok && best_expert >= l[0] {
-                let mut t = vec![0.0; l.len()];
-                t[0] = 1.0;
-                t
+        .zip(&base)
+        .zip(&w)
+        .map(|((l, l0), w)| {
+            let best_expert = l.iter().copied().fold(f64::INFINITY, f64::min);
+            let q0 = if schedule.demo_null_target && best_expert >= l0[0] {
+                1.0
             } else {
-                w.clone()
-            }
+                0.0
+            };
+            std::iter::once(q0)
+                .chain(w.iter().map(|wk| (1.0 - q0) * wk))
+                .collect()
         })
         .collect();
     let b = values.len();
-    let w = constant(&weights, device)?;
-    let expert = (losses * w)?.sum(1)?.mean(0)?;
+    let expert = (expert_losses * constant(&w, device)?)?.sum(1)?.mean(0)?;
     let class_weights = balanced_weights(&targets);
     let ce = (constant(&targets, device)? * &routed.log_probs)?
         .sum(1)?
@@ -295,22 +283,17 @@ pub fn balanced_weights(targets: &[Vec<f64>]) -> Vec<f64> {
         .collect()
 }
 
-/// Preserve on H+ chunks `[B, H, d]`.
+/// Preserve on H+ chunks `[B, H, d]` (the same at every step).
 pub fn preserve_term(
     model: &TrainableReb,
     hidden: &Tensor,
     weights: &LossWeights,
-    schedule: StepSchedule,
 ) -> Result<Tensor, ModelError> {
-    let routed = route(model, hidden, schedule.null_enabled, weights.prob_floor)?;
+    let routed = route(model, hidden, weights.prob_floor)?;
     let k = model.shape.experts;
     let p_experts = routed.probs.narrow(1, 1, k)?;
     let size = (p_experts * &routed.residual_sq)?.sum(1)?;
-    let per_chunk = if schedule.null_enabled {
-        (size - routed.log_probs.narrow(1, 0, 1)?.squeeze(1)?)?
-    } else {
-        size
-    };
+    let per_chunk = (size - routed.log_probs.narrow(1, 0, 1)?.squeeze(1)?)?;
     Ok(per_chunk.mean(0)?)
 }
 
@@ -321,19 +304,13 @@ fn prototype_distance(pooled: &Tensor, prototypes: &Tensor) -> Result<Tensor, Mo
     Ok(((unit - prototypes)?.sqr()?.sum(1)? + NORM_EPS)?.sqrt()?)
 }
 
-/// Redirect and Trust on H- chunks: `(L_R, L_T)`.
+/// Redirect and Trust on H- chunks: `(L_R, L_T)` (the same at every step).
 pub fn redirect_trust_terms(
     model: &TrainableReb,
     batch: &MinusBatch,
     weights: &LossWeights,
-    schedule: StepSchedule,
 ) -> Result<(Tensor, Tensor), ModelError> {
-    let routed = route(
-        model,
-        &batch.hidden,
-        schedule.null_enabled,
-        weights.prob_floor,
-    )?;
+    let routed = route(model, &batch.hidden, weights.prob_floor)?;
     let device = model.device();
     let k = model.shape.experts;
     let pooled = batch.hidden.mean(1)?;
@@ -353,11 +330,11 @@ pub fn redirect_trust_terms(
         .map(|a| {
             let best = a.iter().copied().fold(f64::NEG_INFINITY, f64::max);
             let mut q = vec![0.0; k + 1];
-            if schedule.null_enabled && best <= weights.null_margin {
+            if best <= weights.null_margin {
                 q[0] = 1.0;
             } else {
                 let scaled: Vec<f64> = a.iter().map(|v| v / weights.temperature).collect();
-                q[1..].copy_from_slice(&softmax_masked(&scaled, |_| true));
+                q[1..].copy_from_slice(&softmax(&scaled));
             }
             q
         })
@@ -387,12 +364,12 @@ pub fn objective(
         None => (zero.clone(), zero.clone()),
     };
     let preserve = match plus {
-        Some(hidden) if weights.lambda_p != 0.0 => preserve_term(model, hidden, weights, schedule)?,
+        Some(hidden) if weights.lambda_p != 0.0 => preserve_term(model, hidden, weights)?,
         _ => zero.clone(),
     };
     let (redirect, trust) = match minus {
         Some(batch) if weights.lambda_r != 0.0 || weights.lambda_t != 0.0 => {
-            redirect_trust_terms(model, batch, weights, schedule)?
+            redirect_trust_terms(model, batch, weights)?
         }
         _ => (zero.clone(), zero),
     };

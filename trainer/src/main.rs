@@ -77,9 +77,11 @@ struct Hyper {
     /// Optimiser steps.
     #[arg(long, default_value_t = 30_000)]
     steps: usize,
-    /// Steps at the start with the Null route disabled.
-    #[arg(long, default_value_t = 5_000)]
-    null_off_steps: usize,
+    /// Warm-up: steps at the start in which the demo router target leaves the Null route
+    /// out (responsibility spread over the experts). Preserve (with -log p_0), Redirect (with
+    /// its Null target) and Trust are on from step 0. The paper: the first 5k of 30k.
+    #[arg(long, visible_alias = "null-off-steps", default_value_t = 5_000)]
+    demo_null_off_steps: usize,
     /// Chunks per branch per step.
     #[arg(long, default_value_t = 32)]
     batch: usize,
@@ -151,7 +153,7 @@ impl Hyper {
             experts: self.experts,
             expert_dim: self.expert_dim,
             steps: self.steps,
-            null_off_steps: self.null_off_steps,
+            demo_null_off_steps: self.demo_null_off_steps,
             batch: self.batch,
             lr: self.lr,
             weight_decay: self.weight_decay,
@@ -286,9 +288,9 @@ struct SynthBenchArgs {
     /// Optimiser steps per objective.
     #[arg(long, default_value_t = 1500)]
     steps: usize,
-    /// Steps with the Null route disabled.
-    #[arg(long, default_value_t = 250)]
-    null_off_steps: usize,
+    /// Warm-up steps with Null left out of the demo router target (1/6 of the run, as 5k of 30k).
+    #[arg(long, visible_alias = "null-off-steps", default_value_t = 250)]
+    demo_null_off_steps: usize,
     /// Learning rate.
     #[arg(long, default_value_t = 3e-3)]
     lr: f64,
@@ -607,7 +609,7 @@ fn synth_bench(args: &SynthBenchArgs) -> CliResult {
         experts: args.experts,
         expert_dim: args.expert_dim,
         steps: args.steps,
-        null_off_steps: args.null_off_steps,
+        demo_null_off_steps: args.demo_null_off_steps,
         lr: args.lr,
         seed: args.train_seed,
         checkpoint_every: 0,

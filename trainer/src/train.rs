@@ -1,12 +1,13 @@
 //! The training loop: task-balanced batches from the three branches (demonstrations, H+,
 //! H-), the objective of [`crate::loss`], AdamW with grad-norm clipping, the demo
-//! temperature annealed linearly from `T_d` start to end over the run, the Null route
-//! disabled for the first `null_off_steps`, checkpoints and a CSV loss log.
+//! temperature annealed linearly from `T_d` start to end over the run, the Null route left
+//! out of the demo router target for the first `demo_null_off_steps` (warm-up; every other
+//! term keeps its Null part from step 0), checkpoints and a CSV loss log.
 //!
 //! Output directory:
 //! - `reb.safetensors`: the final REB (contract 1, with `action_proj`);
 //! - `checkpoints/step_NNNNNN.safetensors` every `checkpoint_every` steps;
-//! - `loss.csv`: `step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,null_enabled,grad_norm`;
+//! - `loss.csv`: `step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,demo_null_target,grad_norm`;
 //! - `loss.svg`: the terms over the steps (see [`crate::plot`]);
 //! - `config.json`: the configuration the run used.
 
@@ -74,8 +75,9 @@ pub struct TrainConfig {
     pub expert_dim: usize,
     /// Total optimiser steps.
     pub steps: usize,
-    /// Steps at the start with the Null route disabled.
-    pub null_off_steps: usize,
+    /// Warm-up: steps at the start in which the demo router target leaves Null out.
+    #[serde(alias = "null_off_steps")]
+    pub demo_null_off_steps: usize,
     /// Chunks per branch per step.
     pub batch: usize,
     /// AdamW learning rate.
@@ -108,7 +110,7 @@ impl Default for TrainConfig {
             experts: 8,
             expert_dim: 704,
             steps: 30_000,
-            null_off_steps: 5_000,
+            demo_null_off_steps: 5_000,
             batch: 32,
             lr: 1e-4,
             weight_decay: 0.0,
@@ -136,7 +138,7 @@ impl TrainConfig {
         StepSchedule {
             demo_temperature: self.demo_temperature_start
                 + frac * (self.demo_temperature_end - self.demo_temperature_start),
-            null_enabled: step >= self.null_off_steps,
+            demo_null_target: step >= self.demo_null_off_steps,
         }
     }
 }
@@ -198,8 +200,8 @@ pub struct LogRow {
     pub values: LossValues,
     /// T_d.
     pub demo_temperature: f64,
-    /// Whether the Null route was enabled.
-    pub null_enabled: bool,
+    /// Whether the demo router target could be Null (false during warm-up).
+    pub demo_null_target: bool,
     /// The gradient norm before clipping.
     pub grad_norm: f64,
 }
@@ -389,7 +391,7 @@ pub fn train(
             step,
             values: loss.values,
             demo_temperature: schedule.demo_temperature,
-            null_enabled: schedule.null_enabled,
+            demo_null_target: schedule.demo_null_target,
             grad_norm,
         };
         if step % config.log_every.max(1) == 0 || step + 1 == config.steps {
@@ -458,7 +460,7 @@ impl CsvLog {
             file: std::io::BufWriter::new(file),
             path: path.to_path_buf(),
         };
-        log.line("step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,null_enabled,grad_norm")?;
+        log.line("step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,demo_null_target,grad_norm")?;
         Ok(log)
     }
 
@@ -474,7 +476,7 @@ impl CsvLog {
             v.redirect,
             v.trust,
             r.demo_temperature,
-            r.null_enabled as u8,
+            r.demo_null_target as u8,
             r.grad_norm
         ))
     }

@@ -1,13 +1,16 @@
 //! The Preserve-Redirect-Trust objective against the independent float64 numpy reference
-//! (`tests/reference/trainer_loss_reference.py`, written from docs/method.md and the
-//! conventions of `loss.rs`'s module doc only).
+//! (`tests/reference/trainer_loss_reference.py`, written from the paper's equations as
+//! issue 16 and docs/method.md state them and the conventions of `loss.rs`'s module doc only).
 //!
 //! The reference writes a contract-1 REB (non-zero down projections, layer-norm eps 1e-3 and
 //! residual scale 0.75 in the header), a batch of demo / H+ / H- chunks built so that every
-//! branch of the objective is taken, and the expected terms of four cases (default and
-//! non-default weights, Null route enabled and disabled). Every term of `LossValues` must
-//! match within a relative 1e-4 (plus an absolute 1e-6), and the branch counts the reference
-//! reports must be the ones the fixture was designed for.
+//! branch of the objective is taken, and the expected terms of eight cases: default and
+//! non-default weights after and during the warm-up (the demo router target with and
+//! without Null), and four steps of the paper's 30k-step run (0, 4999, 5000, 29999) whose
+//! T_d and warm-up the reference derives from the step itself, while the Rust side takes
+//! them from `TrainConfig::default().schedule(step)`. Every term of `LossValues` must match
+//! within a relative 1e-5, and the branch counts the reference reports must be the ones the
+//! fixture was designed for.
 
 #[path = "../../tests/common/mod.rs"]
 mod common;
@@ -18,11 +21,12 @@ use failpatch_trainer::loss::{
     objective, DemoBatch, LossValues, LossWeights, MinusBatch, StepSchedule,
 };
 use failpatch_trainer::model::TrainableReb;
+use failpatch_trainer::train::TrainConfig;
 use serde_json::Value;
 use std::path::Path;
 
-const REL_TOL: f64 = 1e-4;
-const ABS_TOL: f64 = 1e-6;
+/// Relative to the size of the value compared (every compared term is non-zero).
+const REL_TOL: f64 = 1e-5;
 
 const TERMS: [&str; 6] = [
     "expert",
@@ -78,17 +82,22 @@ fn rel(got: f64, want: f64) -> f64 {
 }
 
 fn close(got: f64, want: f64) -> bool {
-    (got - want).abs() <= REL_TOL * want.abs() + ABS_TOL
+    (got - want).abs() <= REL_TOL * want.abs()
 }
 
 /// The branch counts each case was designed for (see the fixture in the reference):
 /// (case, demo Null targets, demo w targets, demo classes, H+ chunks with p_0 clamped,
-/// H- chunks with q = Null, H- chunks with q = softmax).
-const DESIGN: [(&str, u64, u64, u64, u64, u64, u64); 4] = [
-    ("default_null_on", 2, 4, 4, 1, 3, 3),
-    ("default_null_off", 0, 6, 3, 0, 0, 6),
-    ("custom_null_on", 2, 4, 4, 1, 2, 4),
-    ("custom_null_off", 0, 6, 3, 0, 0, 6),
+/// H- chunks with q = Null, H- chunks with q = softmax). The warm-up only changes the demo
+/// columns: Preserve's `-log p_0` (with its clamp) and Redirect's Null target stay on.
+const DESIGN: [(&str, u64, u64, u64, u64, u64, u64); 8] = [
+    ("default_after_warmup", 2, 4, 4, 1, 3, 3),
+    ("default_warmup", 0, 6, 3, 1, 3, 3),
+    ("custom_after_warmup", 2, 4, 4, 1, 2, 4),
+    ("custom_warmup", 0, 6, 3, 1, 2, 4),
+    ("paper_step_0", 0, 6, 3, 1, 3, 3),
+    ("paper_step_4999", 0, 6, 3, 1, 3, 3),
+    ("paper_step_5000", 2, 4, 4, 1, 3, 3),
+    ("paper_step_29999", 2, 4, 4, 1, 3, 3),
 ];
 
 fn count(branches: &Value, key: &str) -> u64 {
@@ -171,11 +180,30 @@ fn fixture() -> Fixture {
     }
 }
 
+/// The case's schedule; for a step of the paper's run, the trainer's default schedule at
+/// that step, which must agree with the one the reference derived.
 fn schedule_of(case: &Value) -> StepSchedule {
-    StepSchedule {
+    let given = StepSchedule {
         demo_temperature: f(case, "demo_temperature"),
-        null_enabled: case["null_enabled"].as_bool().expect("null_enabled"),
-    }
+        demo_null_target: case["demo_null_target"]
+            .as_bool()
+            .expect("demo_null_target"),
+    };
+    let Some(step) = case.get("step").and_then(Value::as_u64) else {
+        return given;
+    };
+    let ours = TrainConfig::default().schedule(step as usize);
+    assert_eq!(
+        ours.demo_null_target, given.demo_null_target,
+        "step {step}: warm-up (Null excluded from the demo target) differs from the paper's"
+    );
+    assert!(
+        (ours.demo_temperature - given.demo_temperature).abs() <= 1e-12,
+        "step {step}: T_d {} vs the reference's {}",
+        ours.demo_temperature,
+        given.demo_temperature
+    );
+    ours
 }
 
 #[test]
@@ -188,7 +216,7 @@ fn every_term_matches_the_float64_reference() {
         let name = case["name"].as_str().expect("name");
         check_branches(name, &case["branches"]);
         let weights = weights_of(&case["weights"]);
-        if name.starts_with("default") {
+        if name.starts_with("default") || name.starts_with("paper") {
             assert_eq!(weights, LossWeights::default(), "the paper's defaults");
         }
         let loss = objective(
@@ -240,8 +268,8 @@ fn missing_branches_contribute_zero() {
     let case = fx
         .cases
         .iter()
-        .find(|c| c["name"] == "default_null_on")
-        .expect("default_null_on");
+        .find(|c| c["name"] == "default_after_warmup")
+        .expect("default_after_warmup");
     let want = &case["terms"];
     let weights = weights_of(&case["weights"]);
     let schedule = schedule_of(case);
@@ -286,6 +314,41 @@ fn missing_branches_contribute_zero() {
         &["redirect", "trust"],
     );
     check("nothing", run(None, None, None), &[]);
+}
+
+/// Warm-up changes the demo router target and nothing else: every other term is the same,
+/// bit for bit, with and without Null in the demo target (Preserve keeps `-log p_0`,
+/// Redirect its Null target, from step 0).
+#[test]
+fn warm_up_changes_only_the_demo_router_target() {
+    let fx = fixture();
+    let weights = LossWeights::default();
+    let run = |demo_null_target: bool| {
+        objective(
+            &fx.model,
+            Some(&fx.demo),
+            Some(&fx.plus),
+            Some(&fx.minus),
+            &weights,
+            StepSchedule {
+                demo_temperature: 0.6,
+                demo_null_target,
+            },
+        )
+        .expect("objective")
+        .values
+    };
+    let (warm, after) = (run(false), run(true));
+    assert_eq!(warm.expert, after.expert, "L_expert never sees Null");
+    assert_eq!(warm.preserve, after.preserve);
+    assert_eq!(warm.redirect, after.redirect);
+    assert_eq!(warm.trust, after.trust);
+    assert!(
+        (warm.router_demo - after.router_demo).abs() > 1e-3,
+        "the fixture has demos whose target is Null after warm-up: {} vs {}",
+        warm.router_demo,
+        after.router_demo
+    );
 }
 
 /// The class of a target is its argmax with ties to the lowest index, and each chunk weighs

@@ -21,7 +21,7 @@ fn small_config(objective: Objective, steps: usize) -> TrainConfig {
         experts: 4,
         expert_dim: 32,
         steps,
-        null_off_steps: steps / 6,
+        demo_null_off_steps: steps / 6,
         batch: 32,
         lr: 3e-3,
         objective,
