@@ -8,7 +8,7 @@ use failpatch_trainer::eval::{self, EvalReport};
 use failpatch_trainer::loss::LossWeights;
 use failpatch_trainer::prep;
 use failpatch_trainer::synth::{self, SynthConfig, SynthWorld};
-use failpatch_trainer::train::{self, Objective, TrainConfig, TrainData};
+use failpatch_trainer::train::{self, BatchSplit, LrSchedule, Objective, TrainConfig, TrainData};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -47,6 +47,23 @@ enum Command {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
+enum LrScheduleArg {
+    /// Linear warm-up, then half a cosine down to --lr x --lr-end-factor at the last step.
+    Cosine,
+    /// Linear warm-up, then --lr.
+    Constant,
+}
+
+impl From<LrScheduleArg> for LrSchedule {
+    fn from(s: LrScheduleArg) -> Self {
+        match s {
+            LrScheduleArg::Cosine => LrSchedule::Cosine,
+            LrScheduleArg::Constant => LrSchedule::Constant,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
 enum ObjectiveArg {
     DemoOnly,
     Preserve,
@@ -65,7 +82,9 @@ impl From<ObjectiveArg> for Objective {
     }
 }
 
-/// Every hyperparameter of the defaults table, plus the optimiser's.
+/// Every hyperparameter of the defaults table (the paper's: 30k steps, 5k warm-up, global
+/// batch 32, peak learning rate 2.5e-5, weight decay 1e-10, grad-norm clip 1.0, seed 42),
+/// plus the learning-rate schedule's shape, which the paper does not give.
 #[derive(Args, Clone)]
 struct Hyper {
     /// K, residual experts.
@@ -74,7 +93,7 @@ struct Hyper {
     /// d_e, expert bottleneck width.
     #[arg(long, default_value_t = 704)]
     expert_dim: usize,
-    /// Optimiser steps.
+    /// Optimiser steps (the paper: 30k).
     #[arg(long, default_value_t = 30_000)]
     steps: usize,
     /// Warm-up: steps at the start in which the demo router target leaves the Null route
@@ -82,17 +101,34 @@ struct Hyper {
     /// its Null target) and Trust are on from step 0. The paper: the first 5k of 30k.
     #[arg(long, visible_alias = "null-off-steps", default_value_t = 5_000)]
     demo_null_off_steps: usize,
-    /// Chunks per branch per step.
+    /// Global batch: chunks per step over the three branches, shared as --batch-split says
+    /// (default 16 demo + 8 H+ for Preserve + 8 H- for Redirect and Trust). The paper: 32.
     #[arg(long, default_value_t = 32)]
     batch: usize,
-    /// AdamW learning rate.
-    #[arg(long, default_value_t = 1e-4)]
+    /// Shares of the global batch, DEMO:PLUS:MINUS (H- chunks serve Redirect and Trust
+    /// both). 2:1:1 because the demo branch carries the two unit-weight terms and the only
+    /// action supervision, Preserve and Redirect weigh 0.2 each. A branch that is off (its
+    /// weight 0, or no chunks) gives its share to the others.
+    #[arg(long, default_value = "2:1:1")]
+    batch_split: BatchSplit,
+    /// Peak AdamW learning rate (the paper: 2.5e-5).
+    #[arg(long, default_value = "2.5e-5")]
     lr: f64,
-    /// AdamW weight decay.
-    #[arg(long, default_value_t = 0.0)]
+    /// Learning-rate shape (not in the paper): a linear warm-up of --lr-warmup-steps from
+    /// lr/(W+1) to lr, then cosine decay (openpi's pi0.5 recipe) or constant.
+    #[arg(long, value_enum, default_value = "cosine")]
+    lr_schedule: LrScheduleArg,
+    /// Steps of linear learning-rate warm-up (0: none).
+    #[arg(long, default_value_t = 1_000)]
+    lr_warmup_steps: usize,
+    /// Final learning rate of the cosine schedule as a fraction of --lr (0.1: 2.5e-5 -> 2.5e-6).
+    #[arg(long, default_value_t = 0.1)]
+    lr_end_factor: f64,
+    /// AdamW weight decay (the paper: 1e-10).
+    #[arg(long, default_value = "1e-10")]
     weight_decay: f64,
-    /// Global grad-norm clip (0: off).
-    #[arg(long, default_value_t = 1.0)]
+    /// Global grad-norm clip, 0: off (the paper: 1.0).
+    #[arg(long, default_value = "1.0")]
     grad_clip: f64,
     /// T_d at the first step.
     #[arg(long, default_value_t = 1.0)]
@@ -136,8 +172,8 @@ struct Hyper {
     /// Which terms are on (the ablation ladder).
     #[arg(long, value_enum, default_value = "full")]
     objective: ObjectiveArg,
-    /// Seed of the initial weights and the sampling.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the initial weights and the sampling (the paper: 42).
+    #[arg(long, default_value_t = 42)]
     seed: u64,
     /// Checkpoint period in steps (0: none).
     #[arg(long, default_value_t = 5_000)]
@@ -155,7 +191,11 @@ impl Hyper {
             steps: self.steps,
             demo_null_off_steps: self.demo_null_off_steps,
             batch: self.batch,
+            batch_split: self.batch_split,
             lr: self.lr,
+            lr_schedule: self.lr_schedule.into(),
+            lr_warmup_steps: self.lr_warmup_steps,
+            lr_end_factor: self.lr_end_factor,
             weight_decay: self.weight_decay,
             grad_clip: self.grad_clip,
             demo_temperature_start: self.td_start,
@@ -291,9 +331,15 @@ struct SynthBenchArgs {
     /// Warm-up steps with Null left out of the demo router target (1/6 of the run, as 5k of 30k).
     #[arg(long, visible_alias = "null-off-steps", default_value_t = 250)]
     demo_null_off_steps: usize,
-    /// Learning rate.
+    /// Peak learning rate.
     #[arg(long, default_value_t = 3e-3)]
     lr: f64,
+    /// Learning-rate shape (as `train --lr-schedule`).
+    #[arg(long, value_enum, default_value = "cosine")]
+    lr_schedule: LrScheduleArg,
+    /// Learning-rate warm-up steps (1/30 of the run, as 1k of 30k).
+    #[arg(long, default_value_t = 50)]
+    lr_warmup_steps: usize,
     /// K.
     #[arg(long, default_value_t = 8)]
     experts: usize,
@@ -510,6 +556,12 @@ fn run(command: Command) -> CliResult {
                 Device::Cpu
             };
             let config = args.hyper.config();
+            if config.lr_warmup_steps >= config.steps {
+                eprintln!(
+                    "warning: the learning-rate warm-up ({} steps) does not end within --steps {}; the peak --lr {} is never reached",
+                    config.lr_warmup_steps, config.steps, config.lr
+                );
+            }
             let data = load(&args.data)?;
             let prepared = prep::prepare(&data.rollouts, &data.labels, config.knn)?;
             eprintln!(
@@ -530,6 +582,11 @@ fn run(command: Command) -> CliResult {
                 &device,
                 Some(&args.out),
             )?;
+            let [demo_n, plus_n, minus_n] = outcome.branch_batch;
+            eprintln!(
+                "batch per step: {demo_n} demo + {plus_n} H+ + {minus_n} H- chunks (global {})",
+                config.batch
+            );
             if let Some(last) = outcome.log.last() {
                 eprintln!("step {}: {:?}", last.step, last.values);
             }
@@ -611,6 +668,8 @@ fn synth_bench(args: &SynthBenchArgs) -> CliResult {
         steps: args.steps,
         demo_null_off_steps: args.demo_null_off_steps,
         lr: args.lr,
+        lr_schedule: args.lr_schedule.into(),
+        lr_warmup_steps: args.lr_warmup_steps,
         seed: args.train_seed,
         checkpoint_every: 0,
         log_every: 10,

@@ -1,13 +1,18 @@
 //! The training loop: task-balanced batches from the three branches (demonstrations, H+,
-//! H-), the objective of [`crate::loss`], AdamW with grad-norm clipping, the demo
+//! H-) sharing one global batch ([`BatchSplit`]), the objective of [`crate::loss`], AdamW
+//! with global grad-norm clipping and a learning-rate schedule ([`LrSchedule`]), the demo
 //! temperature annealed linearly from `T_d` start to end over the run, the Null route left
 //! out of the demo router target for the first `demo_null_off_steps` (warm-up; every other
 //! term keeps its Null part from step 0), checkpoints and a CSV loss log.
 //!
+//! Defaults (docs/method.md, "Training"): 30k steps, warm-up 5k, global batch 32 split
+//! 16 demo / 8 H+ / 8 H-, peak learning rate 2.5e-5 with 1k linear warm-up steps then a
+//! cosine decay to 2.5e-6, weight decay 1e-10, grad-norm clip 1.0, seed 42.
+//!
 //! Output directory:
 //! - `reb.safetensors`: the final REB (contract 1, with `action_proj`);
 //! - `checkpoints/step_NNNNNN.safetensors` every `checkpoint_every` steps;
-//! - `loss.csv`: `step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,demo_null_target,grad_norm`;
+//! - `loss.csv`: `step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,demo_null_target,grad_norm,lr`;
 //! - `loss.svg`: the terms over the steps (see [`crate::plot`]);
 //! - `config.json`: the configuration the run used.
 
@@ -65,8 +70,119 @@ impl Objective {
     }
 }
 
-/// Everything a training run is configured by (defaults: docs/method.md's table, where it
-/// has a value; the optimiser settings are ours).
+/// The shape of the learning rate over the run (the paper states only the peak, 2.5e-5).
+///
+/// Both start with a linear warm-up of `lr_warmup_steps` from `lr / (W + 1)` to `lr`
+/// (`lr * (step + 1) / (W + 1)` at step `step < W`); `Cosine` then decays to
+/// `lr * lr_end_factor` along half a cosine over the remaining steps, `Constant` stays at
+/// `lr`. With the defaults (W = 1000, factor 0.1, 30k steps) `Cosine` is the schedule of
+/// openpi's pi0.5 fine-tuning recipe (`CosineDecaySchedule`: warm-up 1k, peak 2.5e-5,
+/// decay to 2.5e-6 at 30k), whose other settings (weight decay 1e-10, clip 1.0, batch 32,
+/// seed 42, 30k steps) are the paper's numbers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// Linear warm-up, then cosine decay to `lr * lr_end_factor` at the last step.
+    Cosine,
+    /// Linear warm-up, then `lr`.
+    Constant,
+}
+
+/// Relative shares of the global batch for the demo, H+ (Preserve) and H- (Redirect and
+/// Trust, which share their chunks) branches.
+///
+/// Default 2:1:1, i.e. 16 / 8 / 8 of 32: the demo branch carries the two unit-weight terms
+/// (`L_expert`, `L_router_demo`) and is the only action supervision, while Preserve and
+/// Redirect are weighted 0.2 each; the H+ and H- branches get equal shares so the router
+/// sees as many keep-Null chunks as redirect chunks. A branch that is off (its weights are
+/// 0 in the objective, or it has no chunks) gives its share to the others, so a step always
+/// draws `batch` chunks in all.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct BatchSplit {
+    /// Demo share.
+    pub demo: u32,
+    /// H+ share.
+    pub plus: u32,
+    /// H- share.
+    pub minus: u32,
+}
+
+impl Default for BatchSplit {
+    fn default() -> Self {
+        Self {
+            demo: 2,
+            plus: 1,
+            minus: 1,
+        }
+    }
+}
+
+impl std::str::FromStr for BatchSplit {
+    type Err = String;
+
+    /// `DEMO:PLUS:MINUS`, e.g. `2:1:1`.
+    fn from_str(text: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = text.split(':').collect();
+        let bad = || format!("{text:?}: expected DEMO:PLUS:MINUS shares, e.g. 2:1:1");
+        if parts.len() != 3 {
+            return Err(bad());
+        }
+        let n = |i: usize| parts[i].trim().parse::<u32>().map_err(|_| bad());
+        Ok(Self {
+            demo: n(0)?,
+            plus: n(1)?,
+            minus: n(2)?,
+        })
+    }
+}
+
+impl std::fmt::Display for BatchSplit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}:{}", self.demo, self.plus, self.minus)
+    }
+}
+
+impl BatchSplit {
+    /// Chunks per step of the demo, H+ and H- branches for a global batch of `batch`, over
+    /// the branches that are on (the demo branch always is): shares proportional to the
+    /// split, rounded by largest remainder (ties to the earlier branch).
+    pub fn sizes(&self, batch: usize, plus_on: bool, minus_on: bool) -> Result<[usize; 3], String> {
+        let on = [true, plus_on, minus_on];
+        let names = ["demo", "H+", "H-"];
+        let shares = [self.demo, self.plus, self.minus];
+        for i in 0..3 {
+            if on[i] && shares[i] == 0 {
+                return Err(format!(
+                    "the {} branch is on but its batch share is 0 (--batch-split {self})",
+                    names[i]
+                ));
+            }
+        }
+        let total: u64 = (0..3).filter(|&i| on[i]).map(|i| shares[i] as u64).sum();
+        let mut sizes = [0usize; 3];
+        let mut rest = Vec::new();
+        for i in (0..3).filter(|&i| on[i]) {
+            let exact = batch as u64 * shares[i] as u64;
+            sizes[i] = (exact / total) as usize;
+            rest.push((exact % total, i));
+        }
+        let missing = batch - sizes.iter().sum::<usize>();
+        rest.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        for &(_, i) in rest.iter().take(missing) {
+            sizes[i] += 1;
+        }
+        if let Some(i) = (0..3).find(|&i| on[i] && sizes[i] == 0) {
+            return Err(format!(
+                "a global batch of {batch} leaves the {} branch no chunk (--batch-split {self})",
+                names[i]
+            ));
+        }
+        Ok(sizes)
+    }
+}
+
+/// Everything a training run is configured by (defaults: docs/method.md's table; the
+/// learning-rate schedule's shape is ours, see [`LrSchedule`]).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
     /// K.
@@ -78,10 +194,18 @@ pub struct TrainConfig {
     /// Warm-up: steps at the start in which the demo router target leaves Null out.
     #[serde(alias = "null_off_steps")]
     pub demo_null_off_steps: usize,
-    /// Chunks per branch per step.
+    /// Global batch: chunks per step over all branches.
     pub batch: usize,
-    /// AdamW learning rate.
+    /// How the global batch is shared by the demo, H+ and H- branches.
+    pub batch_split: BatchSplit,
+    /// Peak AdamW learning rate.
     pub lr: f64,
+    /// Shape of the learning rate over the run.
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear learning-rate warm-up.
+    pub lr_warmup_steps: usize,
+    /// Final learning rate of the cosine decay, as a fraction of `lr`.
+    pub lr_end_factor: f64,
     /// AdamW weight decay.
     pub weight_decay: f64,
     /// Global grad-norm clip.
@@ -112,15 +236,19 @@ impl Default for TrainConfig {
             steps: 30_000,
             demo_null_off_steps: 5_000,
             batch: 32,
-            lr: 1e-4,
-            weight_decay: 0.0,
+            batch_split: BatchSplit::default(),
+            lr: 2.5e-5,
+            lr_schedule: LrSchedule::Cosine,
+            lr_warmup_steps: 1_000,
+            lr_end_factor: 0.1,
+            weight_decay: 1e-10,
             grad_clip: 1.0,
             demo_temperature_start: 1.0,
             demo_temperature_end: 0.2,
             knn: crate::prep::DEFAULT_KNN,
             weights: LossWeights::default(),
             objective: Objective::Full,
-            seed: 0,
+            seed: 42,
             checkpoint_every: 5_000,
             log_every: 50,
         }
@@ -139,6 +267,23 @@ impl TrainConfig {
             demo_temperature: self.demo_temperature_start
                 + frac * (self.demo_temperature_end - self.demo_temperature_start),
             demo_null_target: step >= self.demo_null_off_steps,
+        }
+    }
+
+    /// The learning rate at `step` (0-based), see [`LrSchedule`].
+    pub fn lr_at(&self, step: usize) -> f64 {
+        let warmup = self.lr_warmup_steps;
+        if step < warmup {
+            return self.lr * (step + 1) as f64 / (warmup + 1) as f64;
+        }
+        match self.lr_schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
+                let span = self.steps.saturating_sub(warmup).max(1);
+                let progress = ((step - warmup) as f64 / span as f64).min(1.0);
+                let end = self.lr * self.lr_end_factor;
+                end + (self.lr - end) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
         }
     }
 }
@@ -204,6 +349,8 @@ pub struct LogRow {
     pub demo_null_target: bool,
     /// The gradient norm before clipping.
     pub grad_norm: f64,
+    /// The learning rate of the step.
+    pub lr: f64,
 }
 
 /// What a run produced.
@@ -212,6 +359,8 @@ pub struct TrainOutcome {
     pub model: TrainableReb,
     /// The loss log.
     pub log: Vec<LogRow>,
+    /// Chunks per step of the demo, H+ and H- branches (0 for a branch that is off).
+    pub branch_batch: [usize; 3],
 }
 
 /// Task-balanced sampler: a task uniformly among those present, then a member uniformly.
@@ -310,6 +459,11 @@ pub fn train(
     let use_plus = weights.lambda_p != 0.0 && !plus_sampler.is_empty();
     let use_minus =
         (weights.lambda_r != 0.0 || weights.lambda_t != 0.0) && !minus_sampler.is_empty();
+    let branch_batch = config
+        .batch_split
+        .sizes(config.batch, use_plus, use_minus)
+        .map_err(TrainError::Inputs)?;
+    let [demo_n, plus_n, minus_n] = branch_batch;
 
     if let Some(dir) = out {
         create_dir(&dir.join("checkpoints"))?;
@@ -325,7 +479,9 @@ pub fn train(
     let mut log = Vec::new();
     for step in 0..config.steps {
         let schedule = config.schedule(step);
-        let picks = demo_sampler.draw(&mut rng, config.batch);
+        let lr = config.lr_at(step);
+        opt.set_learning_rate(lr);
+        let picks = demo_sampler.draw(&mut rng, demo_n);
         let demo_batch = DemoBatch {
             hidden: Tensor::from_vec(
                 gather(&demos.hidden, rows_z, &picks),
@@ -340,7 +496,7 @@ pub fn train(
         };
         let plus = if use_plus {
             let picks: Vec<usize> = plus_sampler
-                .draw(&mut rng, config.batch)
+                .draw(&mut rng, plus_n)
                 .into_iter()
                 .map(|j| prep.plus[j])
                 .collect();
@@ -353,7 +509,7 @@ pub fn train(
             None
         };
         let minus = if use_minus {
-            let js = minus_sampler.draw(&mut rng, config.batch);
+            let js = minus_sampler.draw(&mut rng, minus_n);
             let picks: Vec<usize> = js.iter().map(|&j| prep.minus[j]).collect();
             Some(MinusBatch {
                 hidden: Tensor::from_vec(
@@ -393,6 +549,7 @@ pub fn train(
             demo_temperature: schedule.demo_temperature,
             demo_null_target: schedule.demo_null_target,
             grad_norm,
+            lr,
         };
         if step % config.log_every.max(1) == 0 || step + 1 == config.steps {
             if let Some(csv) = csv.as_mut() {
@@ -411,7 +568,11 @@ pub fn train(
         crate::plot::loss_curves(&log, &dir.join("loss.svg"))
             .map_err(|e| TrainError::Inputs(format!("loss.svg: {e}")))?;
     }
-    Ok(TrainOutcome { model, log })
+    Ok(TrainOutcome {
+        model,
+        log,
+        branch_batch,
+    })
 }
 
 /// Scales every gradient by `min(1, clip / ||g||)` (global l2 norm over all variables);
@@ -460,14 +621,14 @@ impl CsvLog {
             file: std::io::BufWriter::new(file),
             path: path.to_path_buf(),
         };
-        log.line("step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,demo_null_target,grad_norm")?;
+        log.line("step,total,expert,router_demo,preserve,redirect,trust,demo_temperature,demo_null_target,grad_norm,lr")?;
         Ok(log)
     }
 
     fn write(&mut self, r: &LogRow) -> Result<(), TrainError> {
         let v = r.values;
         self.line(&format!(
-            "{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{}",
             r.step,
             v.total,
             v.expert,
@@ -477,7 +638,8 @@ impl CsvLog {
             v.trust,
             r.demo_temperature,
             r.demo_null_target as u8,
-            r.grad_norm
+            r.grad_norm,
+            r.lr
         ))
     }
 

@@ -50,6 +50,30 @@ fn data_args(cmd: &mut Command, dir: &Path) {
         .arg(dir.join("action_proj.safetensors"));
 }
 
+/// `train --help` states the paper's optimisation defaults and the batch split.
+#[test]
+fn train_help_states_the_papers_defaults() {
+    let help = ok(trainer().args(["train", "--help"]).output().unwrap());
+    let flat = help.split_whitespace().collect::<Vec<_>>().join(" ");
+    for want in [
+        "--steps <STEPS> Optimiser steps (the paper: 30k) [default: 30000]",
+        "[default: 5000]",
+        "[default: 32]",
+        "16 demo + 8 H+ for Preserve + 8 H- for Redirect and Trust",
+        "--batch-split <BATCH_SPLIT>",
+        "[default: 2:1:1]",
+        "--lr <LR> Peak AdamW learning rate (the paper: 2.5e-5) [default: 2.5e-5]",
+        "[default: cosine]",
+        "--lr-warmup-steps <LR_WARMUP_STEPS>",
+        "[default: 1000]",
+        "--weight-decay <WEIGHT_DECAY> AdamW weight decay (the paper: 1e-10) [default: 1e-10]",
+        "(the paper: 1.0) [default: 1.0]",
+        "(the paper: 42) [default: 42]",
+    ] {
+        assert!(flat.contains(want), "train --help lacks {want:?}:\n{help}");
+    }
+}
+
 #[test]
 fn synth_train_evaluate() {
     let dir = tempfile::tempdir().unwrap();
@@ -91,6 +115,9 @@ fn synth_train_evaluate() {
     assert_eq!(config["experts"], 3);
     assert_eq!(config["weights"]["lambda_p"], 0.2);
     assert_eq!(config["objective"], "full");
+    assert_eq!(config["batch"], 8);
+    assert_eq!(config["lr_schedule"], "cosine");
+    assert_eq!(config["seed"], 42);
 
     // The runtime reads the trained file unchanged.
     let inspect = ok(Command::new(failpatch())

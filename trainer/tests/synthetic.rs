@@ -22,6 +22,7 @@ fn small_config(objective: Objective, steps: usize) -> TrainConfig {
         expert_dim: 32,
         steps,
         demo_null_off_steps: steps / 6,
+        lr_warmup_steps: steps / 30,
         batch: 32,
         lr: 3e-3,
         objective,
