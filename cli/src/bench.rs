@@ -154,6 +154,14 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         true => RT_MEASURING.apply().map_err(|e| format!("--rt: {e}"))?,
         false => Default::default(),
     };
+    let throttled = rt_runtime_us().is_some_and(|us| us >= 0);
+    PACED.store(args.rt && throttled, std::sync::atomic::Ordering::Relaxed);
+    if args.rt && throttled {
+        println!(
+            "--rt: patch calls are paced at 50 % duty (RT throttling: sched_rt_runtime_us = {} would stop a flat-out SCHED_FIFO loop for the rest of each second)",
+            rt_runtime_us().unwrap_or(0)
+        );
+    }
     println!(
         "interference: {} busy processes; real-time placement: {}",
         load.len(),
@@ -191,6 +199,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
                 "backend": args.backend,
                 "rt": args.rt,
                 "load": args.load,
+                "paced": PACED.load(std::sync::atomic::Ordering::Relaxed),
                 "profile": if cfg!(debug_assertions) { "debug" } else { "release" },
             },
             "complete": outcome.is_ok(),
@@ -602,6 +611,7 @@ fn time_calls(
     warmup: usize,
     mut call: impl FnMut() -> Result<(), String>,
 ) -> Result<Vec<Duration>, String> {
+    let paced = PACED.load(std::sync::atomic::Ordering::Relaxed);
     let mut samples = Vec::with_capacity(iters);
     for i in 0..warmup + iters {
         let began = Instant::now();
@@ -610,8 +620,27 @@ fn time_calls(
         if i >= warmup {
             samples.push(took);
         }
+        if paced {
+            std::thread::sleep(took);
+        }
     }
     Ok(samples)
+}
+
+/// Under `--rt`, [`time_calls`] idles as long as each call took (50 % duty): a SCHED_FIFO
+/// thread that runs flat out is stopped by the kernel's RT throttling
+/// (`sched_rt_runtime_us`, 950 ms of every second by default) for 50 ms each second,
+/// which would show as a 50 ms tail that no real caller (a patch per denoising step
+/// between GPU work) sees.
+static PACED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The kernel's RT throttling budget, `sched_rt_runtime_us` (-1 = none), when readable.
+fn rt_runtime_us() -> Option<i64> {
+    std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us")
+        .ok()?
+        .trim()
+        .parse()
+        .ok()
 }
 
 /// `name  N thread(s)  route r` in a fixed width, so the summary lines align.
