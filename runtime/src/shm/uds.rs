@@ -361,3 +361,176 @@ impl UdsClient {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reb::InitOptions;
+    use crate::status::fp_status;
+
+    const D: usize = 32;
+    const A: usize = 6;
+    const ROWS: usize = 5;
+
+    fn reb(action_dim: usize) -> Arc<Reb> {
+        let init = InitOptions {
+            hidden_dim: D,
+            expert_dim: 16,
+            num_experts: 3,
+            action_dim,
+            seed: 11,
+            null_bias: 0.0,
+            ..InitOptions::default()
+        };
+        Arc::new(Reb::from_bytes(&init.to_bytes().unwrap()).unwrap())
+    }
+
+    fn hidden(seed: u32) -> Vec<f32> {
+        (0..ROWS * D)
+            .map(|i| ((i as u32).wrapping_mul(2654435761) ^ seed) % 1000)
+            .map(|x| x as f32 / 250.0 - 2.0)
+            .collect()
+    }
+
+    /// A server on one end of a socket pair, on its own thread; its result when the
+    /// client side closes.
+    fn serve(reb: Arc<Reb>) -> (UnixStream, std::thread::JoinHandle<Result<(), UdsError>>) {
+        let (mut server_end, client_end) = UnixStream::pair().unwrap();
+        let mut server = UdsServer::new(reb, ROWS).unwrap();
+        let thread = std::thread::spawn(move || server.serve(&mut server_end));
+        (client_end, thread)
+    }
+
+    fn client(stream: UnixStream, dim: usize) -> UdsClient {
+        UdsClient {
+            stream,
+            seq: 0,
+            max_rows: ROWS,
+            dim,
+            payload: vec![0u8; ROWS * A * 4],
+        }
+    }
+
+    #[test]
+    fn headers_round_trip_through_their_wire_bytes() {
+        let request = PatchRequest {
+            version: WIRE_VERSION,
+            flags: 3,
+            seq: 0x0102_0304_0506_0708,
+            episode: 9,
+            chunk: 10,
+            step: 11,
+            rows: 12,
+            dim: 13,
+        };
+        assert_eq!(decode_request(&encode_request(&request)), request);
+        let mut probs = [0.0f32; MAX_ROUTES];
+        probs[..4].copy_from_slice(&[0.1, 0.2, 0.3, 0.4]);
+        let response = PatchResponse {
+            version: WIRE_VERSION,
+            status: -7,
+            seq: 42,
+            route: 3,
+            num_routes: 4,
+            probs,
+            rows: 50,
+            action_dim: 32,
+            flags: 1,
+            compute_ns: 12345,
+        };
+        assert_eq!(decode_response(&encode_response(&response)), response);
+    }
+
+    #[test]
+    fn a_round_trip_gives_the_in_process_patch_and_the_server_ends_with_the_client() {
+        let reb = reb(A);
+        let (stream, server) = serve(reb.clone());
+        let mut client = client(stream, D);
+        let mut local = Patcher::new(reb, ROWS).unwrap();
+        for (seed, rows) in [(1, ROWS), (2, 2), (3, 1)] {
+            let z = &hidden(seed)[..rows * D];
+            let mut want = vec![0.0f32; rows * A];
+            let info = local.patch(z, rows, D, Some(&mut want), None).unwrap();
+            let mut got = vec![f32::NAN; rows * A];
+            let reply = client.patch(z, rows, &mut got).unwrap();
+            assert_eq!(got, want, "seed {seed}: the same patch, bit for bit");
+            assert_eq!(reply.route, info.route, "seed {seed}");
+            assert!(reply.compute() < Duration::from_secs(1));
+        }
+        drop(client);
+        assert!(
+            server.join().unwrap().is_ok(),
+            "a client that leaves is not an error"
+        );
+    }
+
+    #[test]
+    fn bad_requests_are_rejected_with_their_status_and_the_connection_survives() {
+        let (stream, server) = serve(reb(A));
+        let mut client = client(stream, D);
+        let mut z = hidden(4);
+        z[7] = f32::NAN;
+        let mut v = vec![0.0f32; ROWS * A];
+        match client.patch(&z, ROWS, &mut v) {
+            Err(UdsError::Rejected(s)) => assert_eq!(s, fp_status::FP_STATUS_NON_FINITE as i32),
+            other => panic!("NaN hidden states: {other:?}"),
+        }
+        // The same connection still serves a good request.
+        let z = hidden(5);
+        client.patch(&z, ROWS, &mut v).unwrap();
+        // Client-side checks: rows out of range, a hidden buffer of the wrong length,
+        // an output of the wrong length.
+        assert!(matches!(
+            client.patch(&z, ROWS + 1, &mut v),
+            Err(UdsError::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            client.patch(&z[..D], 2, &mut v),
+            Err(UdsError::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            client.patch(&z, ROWS, &mut v[..A]),
+            Err(UdsError::BadMessage(_))
+        ));
+        drop(client);
+        assert!(server.join().unwrap().is_ok());
+    }
+
+    #[test]
+    fn a_wrong_width_is_refused_and_an_oversized_request_ends_the_connection() {
+        // A client of another width: the server rejects it by status.
+        let (stream, server) = serve(reb(A));
+        let mut narrow = client(stream, D / 2);
+        let z = vec![0.5f32; 2 * D / 2];
+        let mut v = vec![0.0f32; 2 * A];
+        match narrow.patch(&z, 2, &mut v) {
+            Err(UdsError::Rejected(s)) => assert_ne!(s, 0),
+            other => panic!("wrong width: {other:?}"),
+        }
+        drop(narrow);
+        assert!(server.join().unwrap().is_ok());
+        // More values than the server has room for: it reads no further and ends the
+        // connection with a typed error; the client sees the socket close.
+        let (stream, server) = serve(reb(A));
+        let mut wide = client(stream, 2 * D);
+        let z = vec![0.5f32; ROWS * 2 * D];
+        let mut v = vec![0.0f32; ROWS * A];
+        assert!(matches!(wide.patch(&z, ROWS, &mut v), Err(UdsError::Io(_))));
+        assert!(matches!(
+            server.join().unwrap(),
+            Err(UdsError::BadMessage(_))
+        ));
+    }
+
+    #[test]
+    fn a_server_needs_action_proj_and_rows() {
+        assert!(matches!(
+            UdsServer::new(reb(0), ROWS),
+            Err(UdsError::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            UdsServer::new(reb(A), 0),
+            Err(UdsError::InvalidArgument(_))
+        ));
+    }
+}
