@@ -68,4 +68,37 @@ mod tests {
         assert_eq!(l.misses, 10);
         assert!(LatencySummary::from_samples(&mut [], None).is_none());
     }
+
+    #[test]
+    fn small_sets_ties_and_a_sample_at_the_deadline() {
+        let us = Duration::from_micros;
+        // One sample is every percentile.
+        let one = LatencySummary::from_samples(&mut [us(7)], None).unwrap();
+        assert_eq!(
+            (one.p50, one.p99, one.p999, one.max, one.misses),
+            (us(7), us(7), us(7), us(7), 0)
+        );
+        // Ten samples: p50 is the 5th, p99 and p99.9 the largest (nearest rank).
+        let mut ten: Vec<Duration> = (1..=10).map(us).collect();
+        let s = LatencySummary::from_samples(&mut ten, Some(us(10))).unwrap();
+        assert_eq!((s.p50, s.p99, s.p999), (us(5), us(10), us(10)));
+        assert_eq!(
+            s.misses, 0,
+            "a call that takes exactly the deadline is on time"
+        );
+        // Ties.
+        let mut tied = vec![us(3); 999];
+        tied.push(us(4000));
+        let s = LatencySummary::from_samples(&mut tied, Some(us(3))).unwrap();
+        assert_eq!(
+            (s.p50, s.p99, s.p999, s.max),
+            (us(3), us(3), us(3), us(4000))
+        );
+        assert_eq!(s.misses, 1);
+        assert!(
+            s.line().contains("p99.9      3.0 us") && s.line().contains("(n = 1000)"),
+            "{}",
+            s.line()
+        );
+    }
 }

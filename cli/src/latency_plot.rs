@@ -269,6 +269,47 @@ mod tests {
     }
 
     #[test]
+    fn bins_are_geometric_cover_every_sample_and_keep_the_tail() {
+        let mut values: Vec<f64> = synthetic_samples()
+            .iter()
+            .map(|d| d.as_secs_f64() * 1e6)
+            .collect();
+        values.sort_by(f64::total_cmp);
+        let bins = log_bins(&values);
+        // about 2 sqrt(n) bins, capped
+        assert_eq!(
+            bins.len(),
+            MAX_BINS.min((2.0 * 2000f64.sqrt()).ceil() as usize)
+        );
+        assert_eq!(bins.iter().map(|b| b.count).sum::<usize>(), values.len());
+        assert!((bins[0].low - values[0]).abs() < 1e-9);
+        assert!((bins[bins.len() - 1].high - values[values.len() - 1]).abs() < 1e-6);
+        let ratio = bins[0].high / bins[0].low;
+        for pair in bins.windows(2) {
+            assert!((pair[0].high - pair[1].low).abs() < 1e-9, "contiguous bins");
+            assert!(
+                ((pair[1].high / pair[1].low) / ratio - 1.0).abs() < 1e-9,
+                "equal log width"
+            );
+        }
+        // The 8 calls of the 1.9 ms tail land in the top bins, not in the body's.
+        let tail: usize = bins
+            .iter()
+            .filter(|b| b.low >= 1000.0)
+            .map(|b| b.count)
+            .sum();
+        assert_eq!(tail, 8);
+        // Each value is inside its bin (the last bin is closed).
+        for &v in &values {
+            let holder = bins
+                .iter()
+                .position(|b| v >= b.low - 1e-9 && v <= b.high + 1e-9)
+                .unwrap();
+            assert!(bins[holder].count > 0);
+        }
+    }
+
+    #[test]
     fn latency_plot_handles_zero_equal_and_missing_samples() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("flat.svg");
