@@ -641,7 +641,8 @@ enum fp_status fp_controller_new(const char *policy_dir,
 void fp_controller_free(struct fp_controller *controller);
 
 /**
- * Pushes the latest observation (copied; used by the next inference).
+ * Pushes the latest observation (copied; used by the next inference). On any error
+ * nothing is pushed: the previous observation stays the one the next inference uses.
  */
 enum fp_status fp_controller_push_observation(struct fp_controller *controller,
                                               const struct fp_tensor *inputs,
@@ -656,6 +657,15 @@ enum fp_status fp_controller_tick(struct fp_controller *controller,
                                   float *action_out,
                                   size_t action_len,
                                   enum fp_tick_status *status_out);
+
+/**
+ * Waits up to `timeout_ns` for the inference in flight, so that the next tick can use its
+ * chunk: for start-up (push an observation, wait, then start the control loop) and for
+ * tests. `FP_STATUS_OK` when a chunk is ready for the next tick; `FP_STATUS_TIMEOUT`
+ * otherwise (nothing requested, still running, or the inference failed). The control
+ * loop itself never needs it: `fp_controller_tick` does not wait.
+ */
+enum fp_status fp_controller_wait_ready(struct fp_controller *controller, uint64_t timeout_ns);
 
 /**
  * The controller's counters (the fields `out->struct_size` covers).

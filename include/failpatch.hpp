@@ -630,6 +630,11 @@ class Controller {
   Status tick(nothrow_t, Span<float> action_out, fp_tick_status &status) noexcept {
     return Status(::fp_controller_tick(get(), action_out.data(), action_out.size(), &status));
   }
+  /// Waits up to `timeout_ns` for the inference in flight (start-up: push, wait, then
+  /// run the loop). FP_STATUS_TIMEOUT when no chunk is ready; never call it in the loop.
+  Status wait_ready(nothrow_t, uint64_t timeout_ns) noexcept {
+    return Status(::fp_controller_wait_ready(get(), timeout_ns));
+  }
   Status stats(nothrow_t, ControllerStats &out) const noexcept {
     ControllerStats s{};
     s.struct_size = sizeof s;
@@ -656,6 +661,13 @@ class Controller {
     fp_tick_status status = FP_TICK_NOT_READY;
     detail::throw_if(tick(nothrow, action_out, status));
     return status;
+  }
+  /// True when a chunk is ready within `timeout_ns`; false on a timeout (not an error).
+  bool wait_ready(uint64_t timeout_ns) {
+    const Status st = wait_ready(nothrow, timeout_ns);
+    if (st.code() == FP_STATUS_TIMEOUT) return false;
+    detail::throw_if(st);
+    return true;
   }
   ControllerStats stats() const {
     ControllerStats s{};

@@ -130,6 +130,15 @@ pub enum ControllerError {
     Rt(#[from] RtError),
 }
 
+/// Why [`Controller::try_push_observation`] refused an observation.
+#[derive(Debug)]
+pub enum PushError<E> {
+    /// The caller's fill failed.
+    Fill(E),
+    /// The filled observation does not match the manifest.
+    Observation(ControllerError),
+}
+
 /// Why the worker could not start.
 enum StartError {
     Rt(RtError),
@@ -417,12 +426,29 @@ impl Controller {
         &mut self,
         fill: impl FnOnce(&mut Observation),
     ) -> Result<(), ControllerError> {
-        let mut buffer = self
-            .latest
-            .take()
-            .or_else(|| self.free.pop())
-            .unwrap_or_else(|| self.template.clone());
-        fill(&mut buffer);
+        self.try_push_observation(|o| {
+            fill(o);
+            Ok::<(), std::convert::Infallible>(())
+        })
+        .map_err(|e| match e {
+            PushError::Fill(never) => match never {},
+            PushError::Observation(e) => e,
+        })
+    }
+
+    /// Like [`Controller::push_observation`] with a `fill` that can fail (e.g. a C
+    /// caller's tensors that do not match): on any error the buffer goes back to the
+    /// pool, the previously pushed observation stays the one the next inference uses,
+    /// and nothing is requested.
+    pub fn try_push_observation<E>(
+        &mut self,
+        fill: impl FnOnce(&mut Observation) -> Result<(), E>,
+    ) -> Result<(), PushError<E>> {
+        let mut buffer = self.free.pop().unwrap_or_else(|| self.template.clone());
+        if let Err(e) = fill(&mut buffer) {
+            self.free.push(buffer);
+            return Err(PushError::Fill(e));
+        }
         for (t, tmpl) in buffer.tensors.iter().zip(&self.template.tensors) {
             if t.name != tmpl.name
                 || t.shape != tmpl.shape
@@ -430,13 +456,14 @@ impl Controller {
                 || t.data.len() != tmpl.data.len()
             {
                 self.free.push(buffer);
-                return Err(ControllerError::Observation(format!(
-                    "tensor `{}` does not match the manifest",
-                    tmpl.name
+                return Err(PushError::Observation(ControllerError::Observation(
+                    format!("tensor `{}` does not match the manifest", tmpl.name),
                 )));
             }
         }
-        self.latest = Some(buffer);
+        if let Some(previous) = self.latest.replace(buffer) {
+            self.free.push(previous);
+        }
         if !self.has_current && !self.requested {
             self.request();
         }
@@ -464,9 +491,43 @@ impl Controller {
         }
     }
 
+    /// Waits up to `timeout` for the inference in flight to finish, so that the next
+    /// tick can use its chunk: for start-up (a robot should not move before it has a
+    /// chunk) and for tests that must not depend on the machine's speed. True when a
+    /// chunk is ready for the next tick (or none was in flight and one is there); false
+    /// on a timeout, a failed inference or when nothing was requested. The control loop
+    /// itself never calls this: `tick` does not wait.
+    pub fn wait_ready(&mut self, timeout: Duration) -> bool {
+        if self.pending.is_some() || (self.has_current && !self.requested) {
+            return self.has_current || self.pending.is_some();
+        }
+        if !self.requested {
+            return false;
+        }
+        match self.from_worker.recv_timeout(timeout) {
+            Ok(reply) => match self.accept(reply) {
+                Some(chunk) => {
+                    if self.has_current {
+                        self.pending = Some(chunk);
+                    } else {
+                        self.switch(chunk);
+                    }
+                    true
+                }
+                None => false,
+            },
+            Err(_) => false,
+        }
+    }
+
     /// Takes a finished chunk from the worker, if one is there.
     fn receive(&mut self) -> Option<Chunk> {
         let reply = self.from_worker.try_recv().ok()?;
+        self.accept(reply)
+    }
+
+    /// Books a worker's reply: latency, lead, routes; the chunk unless it failed.
+    fn accept(&mut self, reply: Reply) -> Option<Chunk> {
         self.free.push(reply.observation);
         self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
         self.latencies.record(reply.latency);

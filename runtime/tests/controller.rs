@@ -56,16 +56,14 @@ fn ticks_follow_the_chunks_and_replan_on_time() {
     );
     controller.push_observation(fill).unwrap();
 
-    // Wait (ticking) for the first chunk, then tick at 200 Hz: inference of this policy
-    // takes a few milliseconds, far below the 3-tick lead (15 ms).
-    let started = Instant::now();
-    while controller.tick(&mut action) == TickStatus::NotReady {
-        assert!(
-            started.elapsed() < Duration::from_secs(20),
-            "first chunk never came"
-        );
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    // The first chunk (waited for, as a robot waits before it moves), then ticks that each
+    // wait for the inference in flight: the schedule is the test's, not the machine's
+    // speed, so no tick may hold and no chunk may miss.
+    assert!(
+        controller.wait_ready(Duration::from_secs(30)),
+        "first chunk"
+    );
+    assert_eq!(controller.tick(&mut action), TickStatus::Ok);
     let mut observation = controller.observation_template().clone();
     fill(&mut observation);
     let first = reference
@@ -81,7 +79,7 @@ fn ticks_follow_the_chunks_and_replan_on_time() {
     let mut statuses = Vec::new();
     for _ in 0..120 {
         controller.push_observation(fill).unwrap();
-        std::thread::sleep(Duration::from_millis(5));
+        controller.wait_ready(Duration::from_secs(30));
         statuses.push(controller.tick(&mut action));
     }
     let stats = controller.stats();
@@ -89,7 +87,9 @@ fn ticks_follow_the_chunks_and_replan_on_time() {
         statuses.iter().all(|&s| s == TickStatus::Ok),
         "{statuses:?}"
     );
-    assert!(stats.chunks >= 25, "about one chunk per 4 ticks: {stats:?}");
+    // 121 ticks at 4 per chunk: the first chunk and 30 switches.
+    assert_eq!(stats.chunks, 31, "one chunk per 4 ticks: {stats:?}");
+    assert_eq!(stats.misses, 0, "{stats:?}");
     assert_eq!(stats.holds, 0);
     assert_eq!(stats.errors, 0);
     assert!(stats.worst_inference > Duration::ZERO);
@@ -166,22 +166,32 @@ fn options_are_checked() {
     assert!(Controller::new(small_policy(dir.path()), None, bad).is_err());
 }
 
-/// The scheduling policy and real-time priority of this process's thread named `name`
-/// (fields 41 and 40 of /proc/self/task/TID/stat).
-fn thread_scheduling(name: &str) -> Option<(i64, i64)> {
-    for task in std::fs::read_dir("/proc/self/task").ok()? {
-        let path = task.ok()?.path();
-        let comm = std::fs::read_to_string(path.join("comm")).ok()?;
+/// The scheduling policy and real-time priority of each of this process's threads named
+/// `name` (fields 41 and 40 of /proc/self/task/TID/stat). Other tests of this binary run
+/// controllers too, so there may be several.
+fn thread_scheduling(name: &str) -> Vec<(i64, i64)> {
+    let mut found = Vec::new();
+    for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+        let path = task.path();
+        let Ok(comm) = std::fs::read_to_string(path.join("comm")) else {
+            continue; // the thread ended meanwhile
+        };
+        let Ok(stat) = std::fs::read_to_string(path.join("stat")) else {
+            continue;
+        };
         if comm.trim_end() != name {
             continue;
         }
-        let stat = std::fs::read_to_string(path.join("stat")).ok()?;
-        // Fields after the parenthesised comm, which may hold spaces.
-        let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-        // rest[0] is field 3 (state): field n is rest[n - 3].
-        return Some((rest[41 - 3].parse().ok()?, rest[40 - 3].parse().ok()?));
+        // Fields after the parenthesised comm, which may hold spaces: rest[0] is field 3.
+        let rest: Vec<&str> = stat
+            .rsplit_once(')')
+            .unwrap()
+            .1
+            .split_whitespace()
+            .collect();
+        found.push((rest[41 - 3].parse().unwrap(), rest[40 - 3].parse().unwrap()));
     }
-    None
+    found
 }
 
 #[test]
@@ -224,10 +234,10 @@ fn the_inference_thread_runs_where_and_how_it_is_told_or_says_why_not() {
         Err(e) => panic!("{e}"),
     };
     const SCHED_FIFO: i64 = 1;
-    assert_eq!(
-        thread_scheduling("failpatch-infer"),
-        Some((SCHED_FIFO, 10)),
-        "the inference thread's (policy, priority)"
+    let threads = thread_scheduling("failpatch-infer");
+    assert!(
+        threads.contains(&(SCHED_FIFO, 10)),
+        "no inference thread runs SCHED_FIFO at 10: (policy, priority) of each: {threads:?}"
     );
     let mut action = [0.0f32; 6];
     controller.push_observation(fill).unwrap();
@@ -245,4 +255,48 @@ fn the_inference_thread_runs_where_and_how_it_is_told_or_says_why_not() {
     let stats = controller.stats();
     assert!((1..4).contains(&stats.lead), "auto lead {}", stats.lead);
     assert!(!stats.inference_p999.is_zero() && !stats.tick_period.is_zero());
+}
+
+#[test]
+fn a_failed_push_requests_nothing_and_keeps_the_previous_observation() {
+    let dir = tempfile::tempdir().unwrap();
+    let policy = small_policy(dir.path());
+    let mut reference = Policy::load(dir.path(), BackendKind::Tract).unwrap();
+    let options = ControllerOptions {
+        n_exec: 4,
+        lead: Lead::Ticks(3),
+        seed: 3,
+        ..ControllerOptions::default()
+    };
+    let mut controller = Controller::new(policy, None, options).unwrap();
+    // A fill that writes half its data and fails: nothing is requested.
+    let half_then_fail = |obs: &mut failpatch::policy::Observation| {
+        if let TensorData::F32(v) = &mut obs.tensors[0].data {
+            v.iter_mut().for_each(|x| *x = 9.0);
+        }
+        Err("the camera frame was short")
+    };
+    let refused = controller.try_push_observation(half_then_fail);
+    assert!(matches!(
+        refused,
+        Err(failpatch::controller::PushError::Fill(_))
+    ));
+    assert!(
+        !controller.wait_ready(Duration::from_millis(50)),
+        "a failed push requested"
+    );
+    // A good push, then a failed one: the chunk is the good observation's.
+    controller.push_observation(fill).unwrap();
+    assert!(controller.try_push_observation(half_then_fail).is_err());
+    assert!(controller.wait_ready(Duration::from_secs(30)));
+    let mut action = [0.0f32; 6];
+    assert_eq!(controller.tick(&mut action), TickStatus::Ok);
+    let mut observation = controller.observation_template().clone();
+    fill(&mut observation);
+    let want = reference.infer(&observation, Noise::Seed(3), None).unwrap();
+    assert_eq!(
+        &action[..],
+        &want.actions[..6],
+        "the good observation's chunk"
+    );
 }

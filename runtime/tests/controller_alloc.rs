@@ -15,7 +15,7 @@ use failpatch_testkit::analytic::{self, analytic_config, write_analytic_policy};
 use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use std::path::Path;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[path = "common/counting_alloc.rs"]
 mod counting_alloc;
@@ -44,29 +44,30 @@ fn ticks_and_pushes_allocate_nothing_on_the_control_thread() {
     };
     let mut action = [0.0f32; 6];
     controller.push_observation(fill).unwrap();
-    let started = Instant::now();
+    // Ticks that wait for the inference in flight (Controller::wait_ready): chunks switch
+    // every n_exec ticks whatever the machine's speed.
     while controller.stats().chunks < 3 {
         controller.push_observation(fill).unwrap();
-        controller.tick(&mut action);
-        std::thread::sleep(Duration::from_millis(2));
         assert!(
-            started.elapsed() < Duration::from_secs(30),
-            "no chunks: {:?}",
+            controller.wait_ready(Duration::from_secs(30)),
+            "{:?}",
             controller.stats()
         );
+        controller.tick(&mut action);
     }
     let before = allocations();
     let chunks = controller.stats().chunks;
-    for _ in 0..200 {
+    for _ in 0..40 {
         controller.push_observation(fill).unwrap();
+        controller.wait_ready(Duration::from_secs(30));
         let status = controller.tick(&mut action);
-        assert_ne!(status, TickStatus::NotReady);
-        std::thread::sleep(Duration::from_millis(1));
+        assert_eq!(status, TickStatus::Ok);
     }
     let allocations = allocations() - before;
-    assert!(
-        controller.stats().chunks > chunks,
-        "chunks kept switching while counting"
+    assert_eq!(
+        controller.stats().chunks,
+        chunks + 10,
+        "a chunk every 4 ticks while counting"
     );
     assert_eq!(
         allocations, 0,

@@ -608,6 +608,11 @@ void test_controller_and_shm(const std::string &dir, const std::string &reb_path
              FP_STATUS_SHAPE_MISMATCH);
   CHECK_CODE(c.push_observation(fp::nothrow, fp::Span<const fp::Tensor>(inputs.data(), 3)),
              FP_STATUS_INVALID_ARGUMENT);
+  // The refused push requested nothing: there is nothing to wait for.
+  CHECK_CODE(c.wait_ready(fp::nothrow, 1000), FP_STATUS_TIMEOUT);
+#if FAILPATCH_HPP_EXCEPTIONS
+  CHECK(!c.wait_ready(1000), "a throwing wait for nothing is false");
+#endif
 
   // Tick (2 ms period) until the controller has switched to its third chunk.
   fp::ControllerStats st{};

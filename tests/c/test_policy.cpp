@@ -463,6 +463,10 @@ void test_controller(const std::string &dir, const std::string &reb_path,
   CHECK_STATUS(fp_controller_push_observation(nullptr, inputs.data(), 4),
                FP_STATUS_NULL_POINTER);
 
+  // Nothing pushed yet: nothing to wait for.
+  CHECK_STATUS(fp_controller_wait_ready(c, 1000), FP_STATUS_TIMEOUT);
+  CHECK_STATUS(fp_controller_wait_ready(nullptr, 1000), FP_STATUS_NULL_POINTER);
+
   // Tick until the first chunk arrives (push every tick, like a control loop).
   const auto start = std::chrono::steady_clock::now();
   int not_ready = 0;
@@ -606,6 +610,9 @@ void test_controller_auto_rt(const std::string &dir, const std::string &reb_path
     std::this_thread::sleep_for(std::chrono::milliseconds(2));
   }
   CHECK(st.chunks >= 4, "chunks %llu within 60 s", (unsigned long long)st.chunks);
+  // Start-up as a robot does it: the chunk in flight waited for, then a fresh action.
+  CHECK_STATUS(fp_controller_push_observation(c, inputs.data(), 4), FP_STATUS_OK);
+  CHECK_STATUS(fp_controller_wait_ready(c, 60'000'000'000ull), FP_STATUS_OK);
   CHECK(st.errors == 0, "errors %llu", (unsigned long long)st.errors);
   CHECK(st.lead >= 1 && st.lead <= 5, "auto lead %zu outside 1..=n_exec-1", st.lead);
   std::printf("test_policy: auto lead %zu ticks at %.2f ms, inference p99.9 %.2f ms, margin %.2f ms\n",

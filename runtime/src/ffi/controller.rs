@@ -6,7 +6,9 @@ use super::{
     c_str, checked, fail, fp_backend, fp_patcher_options, fp_reb, fp_status, fp_tensor,
     free_handle, give, need, need_mut, opt_c_str, read_sized, versioned, write_sized,
 };
-use crate::controller::{Controller, ControllerError, ControllerOptions, Lead, TickStatus};
+use crate::controller::{
+    Controller, ControllerError, ControllerOptions, Lead, PushError, TickStatus,
+};
 use crate::rt::ThreadPlacement;
 use crate::status::policy_status;
 use std::ffi::c_char;
@@ -222,7 +224,8 @@ pub unsafe extern "C" fn fp_controller_free(controller: *mut fp_controller) {
     unsafe { free_handle(controller) }
 }
 
-/// Pushes the latest observation (copied; used by the next inference).
+/// Pushes the latest observation (copied; used by the next inference). On any error
+/// nothing is pushed: the previous observation stays the one the next inference uses.
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_push_observation(
     controller: *mut fp_controller,
@@ -231,12 +234,12 @@ pub unsafe extern "C" fn fp_controller_push_observation(
 ) -> fp_status {
     checked(|| {
         let c = unsafe { need_mut(controller, "controller") }?;
-        let mut status = Ok(());
-        let result = c.controller.push_observation(|obs| {
-            status = unsafe { read_inputs(inputs, num_inputs, obs) };
-        });
-        status?;
-        result.map_err(|e| fail(fp_status::FP_STATUS_SHAPE_MISMATCH, e))
+        c.controller
+            .try_push_observation(|obs| unsafe { read_inputs(inputs, num_inputs, obs) })
+            .map_err(|e| match e {
+                PushError::Fill(status) => status,
+                PushError::Observation(e) => fail(fp_status::FP_STATUS_SHAPE_MISMATCH, e),
+            })
     })
 }
 
@@ -275,6 +278,28 @@ pub unsafe extern "C" fn fp_controller_tick(
             TickStatus::Held => fp_tick_status::FP_TICK_HELD,
         };
         Ok(())
+    })
+}
+
+/// Waits up to `timeout_ns` for the inference in flight, so that the next tick can use its
+/// chunk: for start-up (push an observation, wait, then start the control loop) and for
+/// tests. `FP_STATUS_OK` when a chunk is ready for the next tick; `FP_STATUS_TIMEOUT`
+/// otherwise (nothing requested, still running, or the inference failed). The control
+/// loop itself never needs it: `fp_controller_tick` does not wait.
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_wait_ready(
+    controller: *mut fp_controller,
+    timeout_ns: u64,
+) -> fp_status {
+    checked(|| {
+        let c = &mut unsafe { need_mut(controller, "controller") }?.controller;
+        match c.wait_ready(std::time::Duration::from_nanos(timeout_ns)) {
+            true => Ok(()),
+            false => Err(super::fail_static(
+                fp_status::FP_STATUS_TIMEOUT,
+                c"no chunk is ready: nothing requested (push an observation), still inferring, or the inference failed",
+            )),
+        }
     })
 }
 
