@@ -60,5 +60,9 @@ cargo clippy --workspace --all-targets --profile "$profile" --locked -- -D warni
 cargo build --workspace --profile "$profile" --locked
 # The Python shared-memory client (contract 3) end to end against the real sidecar binary.
 FAILPATCH_BIN="$target_dir/$profile/failpatch" .venv/bin/python examples/python/test_client.py
+# The PyTorch hook: .venv has no torch (the wheel is GBs), so this only checks that
+# failpatch.torch_hook imports without torch and prints "SKIPPED"; run it with a torch venv
+# for the real test (examples/python/README.md).
+FAILPATCH_BIN="$target_dir/$profile/failpatch" .venv/bin/python examples/python/test_torch_hook.py
 # FAILPATCH_REQUIRE_TOOLS: tests/c_abi.rs fails instead of skipping when a tool is missing.
 FAILPATCH_REQUIRE_TOOLS=1 cargo test --workspace --profile "$profile" --locked --no-fail-fast
