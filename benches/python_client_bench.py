@@ -282,7 +282,8 @@ def main():
     finally:
         for p in children:
             if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
+                # (no SIGCONT here: iceoryx2 0.10 keeps only the last signal, and a SIGCONT
+                # handled after the SIGINT would erase the termination request)
                 p.send_signal(signal.SIGINT)
                 try:
                     p.wait(timeout=10)
