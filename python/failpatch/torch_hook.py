@@ -182,7 +182,8 @@ class PatchHookHandle:
         st.calls += 1
         hidden = args[0] if args else kwargs.get("input")
         client = self.client
-        if hidden is None or hidden.dim() < 2 or output.shape[:-1] != hidden.shape[:-1]:
+        if (not isinstance(hidden, torch.Tensor) or not isinstance(output, torch.Tensor)
+                or hidden.dim() < 2 or output.shape[:-1] != hidden.shape[:-1]):
             self._fail("errors", f"unexpected input: {getattr(hidden, 'shape', None)}")
             st.last_routes = []
             return None
