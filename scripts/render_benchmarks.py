@@ -185,7 +185,7 @@ def main():
     if len(ctl_runs) > 1:
         out += ["## The controller under interference, with and without real-time placement", "",
                 "`--load N`: N busy processes at normal priority for the whole run; `--rt`: the control",
-                "loop SCHED_FIFO 80 on CPU 0 with memory locked and /dev/cpu_dma_latency held at 0, the",
+                "loop SCHED_FIFO 80 on CPU 0 with /dev/cpu_dma_latency held at 0 (no mlockall: see `--lock-memory`), the",
                 "inference thread SCHED_FIFO 70 on the last CPU.", ""]
         out.append("| run | tick p50 / p99.9 / max | p99.9 / p50 | wake-up p99.9 / max | loop overruns | chunk misses | worst inference | lead, margin |")
         out.append("|---|---|---|---|---|---|---|---|")

@@ -63,24 +63,32 @@ pub(crate) struct BenchArgs {
     #[arg(long)]
     pin: bool,
     /// Real-time placement: the measuring thread (the patch loop, the control loop) runs
-    /// SCHED_FIFO 80 on CPU 0 with memory locked and /dev/cpu_dma_latency held at 0; the
-    /// controller's inference thread SCHED_FIFO 70 on the last CPU. Needs CAP_SYS_NICE,
-    /// CAP_IPC_LOCK and write access to /dev/cpu_dma_latency (root).
+    /// SCHED_FIFO 80 on CPU 0 with /dev/cpu_dma_latency held at 0; the controller's
+    /// inference thread SCHED_FIFO 70 on the last CPU. Needs CAP_SYS_NICE and write access
+    /// to /dev/cpu_dma_latency (root).
     #[arg(long)]
     rt: bool,
+    /// With --rt: also mlockall(MCL_CURRENT | MCL_FUTURE). Measured here it hurts with an
+    /// allocating backend: tract's per-op allocations are then faulted in and locked under
+    /// the mm lock, inference got ~30 % slower and the control loop's wake-ups stalled up
+    /// to 100 ms (10,000 ticks: 1 chunk miss vs none without it).
+    #[arg(long, requires = "rt")]
+    lock_memory: bool,
     /// Interference: N busy processes at normal priority for the whole bench, started and
     /// stopped by the bench itself.
     #[arg(long, default_value_t = 0, value_name = "N")]
     load: usize,
 }
 
-/// The placement `--rt` gives the measuring thread.
-const RT_MEASURING: ThreadPlacement = ThreadPlacement {
-    cpu: Some(0),
-    fifo_priority: Some(80),
-    lock_memory: true,
-    hold_cpu_dma_latency: true,
-};
+/// The placement `--rt` gives the measuring thread (`--lock-memory` adds mlockall).
+fn rt_measuring(lock_memory: bool) -> ThreadPlacement {
+    ThreadPlacement {
+        cpu: Some(0),
+        fifo_priority: Some(80),
+        lock_memory,
+        hold_cpu_dma_latency: true,
+    }
+}
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Scenario {
@@ -151,7 +159,9 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
     // The interference outlives every scenario: a bound well above any bench's length.
     let load = Load::start(args.load, Duration::from_secs(3600))?;
     let _placed = match args.rt {
-        true => RT_MEASURING.apply().map_err(|e| format!("--rt: {e}"))?,
+        true => rt_measuring(args.lock_memory)
+            .apply()
+            .map_err(|e| format!("--rt: {e}"))?,
         false => Default::default(),
     };
     let throttled = rt_runtime_us().is_some_and(|us| us >= 0);
@@ -166,7 +176,11 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         "interference: {} busy processes; real-time placement: {}",
         load.len(),
         if args.rt {
-            "SCHED_FIFO 80 on CPU 0, memory locked, /dev/cpu_dma_latency held at 0 (controller inference: SCHED_FIFO 70 on the last CPU)"
+            if args.lock_memory {
+                "SCHED_FIFO 80 on CPU 0, memory locked, /dev/cpu_dma_latency held at 0 (controller inference: SCHED_FIFO 70 on the last CPU)"
+            } else {
+                "SCHED_FIFO 80 on CPU 0, /dev/cpu_dma_latency held at 0 (controller inference: SCHED_FIFO 70 on the last CPU)"
+            }
         } else {
             "none"
         }
@@ -198,6 +212,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
                 "lead": lead_name(args.lead),
                 "backend": args.backend,
                 "rt": args.rt,
+                "lock_memory": args.lock_memory,
                 "load": args.load,
                 "paced": PACED.load(std::sync::atomic::Ordering::Relaxed),
                 "profile": if cfg!(debug_assertions) { "debug" } else { "release" },

@@ -161,6 +161,9 @@ def check_against_cli(client, reb, z, tag, K):
     close(v, want["action"], f"{tag} v")
     assert np.array_equal(v, v2), f"{tag}: v differs with return_hidden"
     close(zp, want["patched_hidden"], f"{tag} Z'")
+    # the patch itself, on its own scale (dZ is a few % of Z'): zero on the Null route
+    z2 = np.asarray(z, dtype=np.float32).reshape(zp.shape)
+    close(zp - z2, want["patched_hidden"].reshape(zp.shape) - z2, f"{tag} dZ")
     assert v.dtype == np.float32 and zp.dtype == np.float32
     return route
 
@@ -245,11 +248,18 @@ def run_reb(tag, d, d_e, K, A, timing=False):
     # a [1, H, d] array is accepted too, and a float64 one is converted
     v3, _, _ = client.patch(z[None].astype(np.float64), SLOW)
     close(v3, client.patch(z, SLOW)[0], f"{tag} [1,H,d] input")
-    # several routes: push Z along different directions until the router picks others
+    # several routes: push Z along different directions until the router picks others;
+    # the first Z of each new route is checked against `failpatch patch` too
     for s in range(12):
         zz = (z + rng.standard_normal((1, d)).astype(np.float32) * (s + 1)).astype(np.float32)
-        routes.add(client.patch(zz, SLOW)[1])
-    print(f"[{tag}] matches `failpatch patch` (rows 50/1/17, return_hidden); routes seen {sorted(routes)}")
+        route = client.patch(zz, SLOW)[1]
+        if route not in routes:
+            check_against_cli(client, reb, zz, f"{tag}_route{route}", K)
+            routes.add(route)
+    experts = sorted(r for r in routes if r > 0)
+    if not experts:
+        raise AssertionError(f"{tag}: no expert route was exercised (routes seen {sorted(routes)})")
+    print(f"[{tag}] matches `failpatch patch` (rows 50/1/17, return_hidden, expert routes {experts}); routes seen {sorted(routes)}")
 
     # ---- malformed requests: an error status, and the sidecar keeps serving
     good = client.patch(z, SLOW)
