@@ -26,6 +26,11 @@ $bin ${run_all#failpatch }
 $bin ${run_ctl#failpatch }
 $bin ${run_load#failpatch }
 $bin ${run_rt#failpatch }
+# The optional PyTorch bf16 peer: TORCH_PYTHON=/path/to/python-with-torch.
+rm -f "$out/torch.json"
+if [[ -n "${TORCH_PYTHON:-}" ]]; then
+  "$TORCH_PYTHON" benches/torch_peer/torch_bf16_peer.py --failpatch "$bin" --iters "$iters" --json "$out/torch.json"
+fi
 .venv/bin/python scripts/render_benchmarks.py \
   "$(printf '%s\n%s\n%s\n%s\n%s' 'bash scripts/benchmarks.sh   # runs, in release:' "$run_all" "$run_ctl" "$run_load" "$run_rt")" \
   BENCHMARKS.md "$out/all.json" "$out/controller.json" "$out/load.json" "$out/load-rt.json"

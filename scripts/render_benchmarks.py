@@ -125,6 +125,20 @@ def main():
             f"{ratio(b['p50_us'], a['p50_us'])} |"
         )
     out.append("")
+    # The optional PyTorch bf16 peer (benches/torch_peer/torch_bf16_peer.py, written next
+    # to the runs by benchmarks.sh when TORCH_PYTHON names a Python with torch).
+    torch_json = os.path.join(os.path.dirname(os.path.abspath(runs[0])), "torch.json")
+    if os.path.exists(torch_json):
+        t = json.load(open(torch_json))
+        mine, peer = t["failpatch"], t["torch"]
+        out += [f"bf16 against PyTorch {peer.get('version')} on the CPU (oneDNN; one thread, one expert step; "
+                "failpatch's row is its whole patch, router and W_v included), same script run:", ""]
+        out.append("| engine | p50 | p99 | p99.9 | max | p50 / failpatch p50 |")
+        out.append("|---|---|---|---|---|---|")
+        for name, r in (("failpatch bf16", mine), ("torch bf16", peer)):
+            out.append(f"| {name} | {fmt_us(r['p50_us'])} | {fmt_us(r['p99_us'])} | {fmt_us(r['p999_us'])} | "
+                       f"{fmt_us(r['max_us'])} | {ratio(r['p50_us'], mine['p50_us'])} |")
+        out.append("")
     tract = [r for r in rows if r.get("scenario") == "policy-chunk" and r.get("engine") == "tract"]
     ort = [r for r in rows if r.get("scenario") == "policy-chunk" and r.get("engine") == "ort"]
     if tract and ort:
