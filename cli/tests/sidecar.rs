@@ -392,6 +392,33 @@ fn sigint_and_sigterm_shut_down_cleanly_even_right_after_start() {
     }
 }
 
+#[test]
+fn a_termination_request_followed_by_sigcont_is_not_lost() {
+    // systemd stops a service with SIGTERM then SIGCONT; iceoryx2 0.10's signal slot lost
+    // the SIGTERM about one time in ten. Ten tries, both termination signals.
+    let dir = tempfile::tempdir().unwrap();
+    let reb_path = write_reb(dir.path(), 0.0);
+    for attempt in 0..10 {
+        let signal = if attempt % 2 == 0 {
+            libc::SIGTERM
+        } else {
+            libc::SIGINT
+        };
+        let name = service(&format!("sigcont{attempt}"));
+        let mut sidecar = SidecarProcess::start(&reb_path, &name);
+        let mut client = connect(&name);
+        // Armed, the sidecar is polling (where the lost request was seen).
+        client.arm().unwrap();
+        sidecar.signal(signal);
+        sidecar.signal(libc::SIGCONT);
+        let status = sidecar.wait();
+        assert!(
+            status.success(),
+            "attempt {attempt} (signal {signal}): {status:?}"
+        );
+    }
+}
+
 /// Run as a child process by the test below: patches in a loop and prints each answer.
 #[test]
 #[ignore = "a helper process of a_killed_client_costs_the_sidecar_nothing"]

@@ -20,6 +20,7 @@ pub mod policy;
 pub mod reb;
 pub mod rt;
 pub mod shm;
+pub mod signals;
 pub mod status;
 pub mod tensor_file;
 

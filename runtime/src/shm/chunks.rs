@@ -58,7 +58,7 @@ impl ChunkPublisher {
                 "rows ({rows}) and action_dim ({action_dim}) must be at least 1"
             )));
         }
-        let node = super::create_node("failpatch-chunks", false)?;
+        let node = super::create_node("failpatch-chunks")?;
         let publisher = node
             .service_builder(&super::service_name(service)?)
             .publish_subscribe::<[f32]>()
@@ -131,7 +131,7 @@ pub struct ChunkSubscriber {
 impl ChunkSubscriber {
     /// Opens (or creates, so it may start before the publisher) the action-chunk service.
     pub fn open(service: &str) -> Result<Self, ShmError> {
-        let node = super::create_node("failpatch-chunk-subscriber", false)?;
+        let node = super::create_node("failpatch-chunk-subscriber")?;
         let subscriber = node
             .service_builder(&super::service_name(service)?)
             .publish_subscribe::<[f32]>()

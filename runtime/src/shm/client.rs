@@ -84,7 +84,7 @@ impl ShmClient {
                 "max_rows ({max_rows}) and dim ({dim}) must be at least 1"
             )));
         }
-        let node = super::create_node("failpatch-client", false)?;
+        let node = super::create_node("failpatch-client")?;
         let names = super::service_names(service)?;
         let patch = node
             .service_builder(&names.patch)

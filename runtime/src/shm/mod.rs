@@ -119,19 +119,13 @@ pub(crate) fn service_names(base: &str) -> Result<ServiceNames, ShmError> {
 ///
 /// With `handle_signals` the node installs SIGINT/SIGTERM handlers (`Node::wait` reports
 /// them; the sidecar binary); library users keep their own signal handlers.
-pub(crate) fn create_node(
-    name: &str,
-    handle_signals: bool,
-) -> Result<Node<ipc::Service>, ShmError> {
+pub(crate) fn create_node(name: &str) -> Result<Node<ipc::Service>, ShmError> {
     let node_name = NodeName::new(name).map_err(|e| ipc_error("name the node", name, e))?;
-    let mode = if handle_signals {
-        SignalHandlingMode::HandleTerminationRequests
-    } else {
-        SignalHandlingMode::Disabled
-    };
+    // Signals are never iceoryx2's: a process that wants SIGINT/SIGTERM handled uses
+    // crate::signals (iceoryx2 0.10 can lose a termination request, see there).
     let node = NodeBuilder::new()
         .name(&node_name)
-        .signal_handling_mode(mode)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| ipc_error("create an iceoryx2 node", name, e))?;
     let state = node.try_cleanup_dead_nodes();

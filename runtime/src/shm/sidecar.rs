@@ -104,7 +104,8 @@ pub struct Sidecar {
     hidden_dim: usize,
     action_dim: usize,
     stats: SidecarStats,
-    node: Node<ipc::Service>,
+    /// Keeps the services alive.
+    _node: Node<ipc::Service>,
 }
 
 impl Sidecar {
@@ -133,11 +134,14 @@ impl Sidecar {
         )
         .map_err(|e| ShmError::InvalidArgument(e.to_string()))?;
 
-        let node = super::create_node("failpatch-sidecar", options.handle_signals)?;
+        // Our own SIGINT/SIGTERM flag (crate::signals), not iceoryx2's: installed before the
+        // services exist, so a signal right after start-up is a clean shutdown.
+        let node = super::create_node("failpatch-sidecar")?;
         if options.handle_signals {
-            // iceoryx2 installs its SIGINT/SIGTERM handlers on the first wait; do it now so
-            // a signal right after start-up is a clean shutdown, not the default action.
-            if node.wait(Duration::ZERO).is_err() {
+            crate::signals::install_termination_handlers().map_err(|e| {
+                ShmError::InvalidArgument(format!("cannot install SIGINT/SIGTERM handlers: {e}"))
+            })?;
+            if crate::signals::termination_requested() {
                 return Err(ShmError::Interrupted);
             }
         }
@@ -180,7 +184,7 @@ impl Sidecar {
             hidden_dim,
             action_dim,
             stats: SidecarStats::default(),
-            node,
+            _node: node,
         })
     }
 
@@ -206,7 +210,7 @@ impl Sidecar {
         let mut window = PollWindow::new(self.options.poll_max);
         loop {
             self.poll_and_serve(window.current())?;
-            if self.node.wait(Duration::ZERO).is_err() {
+            if self.options.handle_signals && crate::signals::termination_requested() {
                 tracing::info!(
                     served = self.stats.served,
                     rejected = self.stats.rejected,
