@@ -346,6 +346,48 @@ fn cache_train_and_patch_on_the_test_policy() {
     let actions = failpatch::tensor_file::read_f32(&out_path, "actions").unwrap();
     assert_eq!(actions.shape[0], h);
     assert!(actions.values.iter().all(|v| v.is_finite()));
+    // What the CLI wrote is the trained REB's patch: the same chunk and routes as the
+    // library patching in process with that file, and the base policy's chunk exactly
+    // when (and only when) every step took the Null route.
+    let mut policy = Policy::load(&policy_dir, BackendKind::Tract).unwrap();
+    let trained = std::sync::Arc::new(failpatch::Reb::load(&reb).unwrap());
+    let mut patcher = policy
+        .patcher(trained, failpatch::PatcherOptions::default())
+        .unwrap();
+    let obs = &rollout_obs[1][3];
+    let patched = policy
+        .infer(obs, failpatch::policy::Noise::Seed(3), Some(&mut patcher))
+        .unwrap();
+    let base = policy
+        .infer(obs, failpatch::policy::Noise::Seed(3), None)
+        .unwrap();
+    assert_eq!(
+        actions.values, patched.actions,
+        "CLI vs in-process patched chunk"
+    );
+    let out_bytes = std::fs::read(&out_path).unwrap();
+    let out_file = safetensors::SafeTensors::deserialize(&out_bytes).unwrap();
+    let cli_routes: Vec<i64> = out_file
+        .tensor("routes")
+        .unwrap()
+        .data()
+        .chunks_exact(8)
+        .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    let routes: Vec<i64> = patched.routes.iter().map(|&r| r as i64).collect();
+    assert_eq!(cli_routes, routes, "routes");
+    eprintln!("policy_pipeline: routes of the patched chunk {routes:?}");
+    if routes.iter().all(|&r| r == 0) {
+        assert_eq!(
+            patched.actions, base.actions,
+            "all-Null steps must give the base chunk"
+        );
+    } else {
+        assert_ne!(
+            patched.actions, base.actions,
+            "expert steps {routes:?} changed nothing"
+        );
+    }
 
     // Route traces of the rollouts.
     let traces = dir.path().join("traces");
