@@ -661,9 +661,10 @@ enum fp_status fp_controller_tick(struct fp_controller *controller,
 /**
  * Waits up to `timeout_ns` for the inference in flight, so that the next tick can use its
  * chunk: for start-up (push an observation, wait, then start the control loop) and for
- * tests. `FP_STATUS_OK` when a chunk is ready for the next tick; `FP_STATUS_TIMEOUT`
- * otherwise (nothing requested, still running, or the inference failed). The control
- * loop itself never needs it: `fp_controller_tick` does not wait.
+ * tests. `FP_STATUS_OK` when the next tick gives a fresh action (a chunk arrived, or with
+ * nothing in flight the current chunk has actions left); `FP_STATUS_TIMEOUT` otherwise
+ * (still running, the inference failed, or nothing requested and no actions left). The
+ * control loop itself never needs it: `fp_controller_tick` does not wait.
  */
 enum fp_status fp_controller_wait_ready(struct fp_controller *controller, uint64_t timeout_ns);
 

@@ -303,6 +303,11 @@ impl Controller {
                 )))
             }
             Lead::Ticks(lead) => lead,
+            Lead::Auto if n_exec < 2 => {
+                return Err(ControllerError::InvalidOption(format!(
+                    "Lead::Auto needs n_exec >= 2 (a lead of 1..n_exec ticks), got {n_exec}"
+                )))
+            }
             Lead::Auto => n_exec - 1,
         };
         let robot_dims = m.robot_action_dims.len();
@@ -446,20 +451,12 @@ impl Controller {
     ) -> Result<(), PushError<E>> {
         let mut buffer = self.free.pop().unwrap_or_else(|| self.template.clone());
         if let Err(e) = fill(&mut buffer) {
-            self.free.push(buffer);
+            self.recycle_observation(buffer);
             return Err(PushError::Fill(e));
         }
-        for (t, tmpl) in buffer.tensors.iter().zip(&self.template.tensors) {
-            if t.name != tmpl.name
-                || t.shape != tmpl.shape
-                || t.data.dtype() != tmpl.data.dtype()
-                || t.data.len() != tmpl.data.len()
-            {
-                self.free.push(buffer);
-                return Err(PushError::Observation(ControllerError::Observation(
-                    format!("tensor `{}` does not match the manifest", tmpl.name),
-                )));
-            }
+        if let Some(what) = self.mismatch(&buffer) {
+            self.recycle_observation(buffer);
+            return Err(PushError::Observation(ControllerError::Observation(what)));
         }
         if let Some(previous) = self.latest.replace(buffer) {
             self.free.push(previous);
@@ -468,6 +465,34 @@ impl Controller {
             self.request();
         }
         Ok(())
+    }
+
+    /// How `observation` departs from the manifest's template, if it does.
+    fn mismatch(&self, observation: &Observation) -> Option<String> {
+        let (got, want) = (&observation.tensors, &self.template.tensors);
+        if got.len() != want.len() {
+            return Some(format!(
+                "{} tensors, the manifest has {}",
+                got.len(),
+                want.len()
+            ));
+        }
+        got.iter().zip(want).find_map(|(t, tmpl)| {
+            let same = t.name == tmpl.name
+                && t.shape == tmpl.shape
+                && t.data.dtype() == tmpl.data.dtype()
+                && t.data.len() == tmpl.data.len();
+            (!same).then(|| format!("tensor `{}` does not match the manifest", tmpl.name))
+        })
+    }
+
+    /// Returns a refused buffer to the pool in the manifest's shape (a Rust `fill` may
+    /// have replaced or resized its tensors).
+    fn recycle_observation(&mut self, mut buffer: Observation) {
+        if self.mismatch(&buffer).is_some() {
+            buffer.clone_from(&self.template);
+        }
+        self.free.push(buffer);
     }
 
     /// Sends the latest observation to the worker, if it is idle.
@@ -493,16 +518,18 @@ impl Controller {
 
     /// Waits up to `timeout` for the inference in flight to finish, so that the next
     /// tick can use its chunk: for start-up (a robot should not move before it has a
-    /// chunk) and for tests that must not depend on the machine's speed. True when a
-    /// chunk is ready for the next tick (or none was in flight and one is there); false
-    /// on a timeout, a failed inference or when nothing was requested. The control loop
-    /// itself never calls this: `tick` does not wait.
+    /// chunk) and for tests that must not depend on the machine's speed. True when the
+    /// next tick gives a fresh action (a chunk arrived, or with nothing in flight the
+    /// current chunk has actions left); false on a timeout, a failed inference, or
+    /// nothing requested and no actions left. The control loop itself never calls this:
+    /// `tick` does not wait.
     pub fn wait_ready(&mut self, timeout: Duration) -> bool {
-        if self.pending.is_some() || (self.has_current && !self.requested) {
-            return self.has_current || self.pending.is_some();
+        if self.pending.is_some() {
+            return true;
         }
         if !self.requested {
-            return false;
+            // Nothing in flight: ready when the current chunk has actions left.
+            return self.has_current && self.step < self.horizon;
         }
         match self.from_worker.recv_timeout(timeout) {
             Ok(reply) => match self.accept(reply) {
@@ -530,9 +557,13 @@ impl Controller {
     fn accept(&mut self, reply: Reply) -> Option<Chunk> {
         self.free.push(reply.observation);
         self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
-        self.latencies.record(reply.latency);
-        self.stats.inference_p999 = self.latencies.quantile(0.999);
-        self.update_lead();
+        if reply.error.is_none() {
+            // Only chunks that arrived say how long a chunk takes (a fast failure would
+            // pull the automatic lead down).
+            self.latencies.record(reply.latency);
+            self.stats.inference_p999 = self.latencies.quantile(0.999);
+            self.update_lead();
+        }
         if reply.error.is_some() {
             // Keep executing what we have; the next tick may request again.
             self.stats.errors += 1;

@@ -220,16 +220,12 @@ pub struct AppliedPlacement {
 }
 
 impl ThreadPlacement {
-    /// Applies the settings to the calling thread in the order affinity, memory,
-    /// priority, latency hold; the first refusal is the error (and the later settings are
-    /// not tried).
+    /// Applies the settings to the calling thread in the order affinity, priority,
+    /// latency hold, memory (process-wide, so last); the first refusal is the error (and
+    /// the later settings are not tried).
     pub fn apply(&self) -> Result<AppliedPlacement, RtError> {
         if let Some(cpu) = self.cpu {
             pin_to_cpu(cpu)?;
-        }
-        if self.lock_memory {
-            lock_memory()?;
-            prefault_stack(256 * 1024);
         }
         if let Some(priority) = self.fifo_priority {
             set_fifo_priority(priority)?;
@@ -238,6 +234,11 @@ impl ThreadPlacement {
             true => Some(DmaLatencyHold::new()?),
             false => None,
         };
+        // Last: mlockall is process-wide, so a refusal above leaves nothing locked.
+        if self.lock_memory {
+            lock_memory()?;
+            prefault_stack(256 * 1024);
+        }
         Ok(AppliedPlacement {
             _dma_latency: dma_latency,
         })

@@ -164,6 +164,13 @@ fn options_are_checked() {
         ..ControllerOptions::default()
     };
     assert!(Controller::new(small_policy(dir.path()), None, bad).is_err());
+    // An automatic lead needs room for at least one tick.
+    let bad = ControllerOptions {
+        n_exec: 1,
+        lead: Lead::Auto,
+        ..ControllerOptions::default()
+    };
+    assert!(Controller::new(small_policy(dir.path()), None, bad).is_err());
 }
 
 /// The scheduling policy and real-time priority of each of this process's threads named

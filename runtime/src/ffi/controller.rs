@@ -211,6 +211,7 @@ pub unsafe extern "C" fn fp_controller_new(
             .map_err(|e| match &e {
                 ControllerError::ChunkService(s) => fail(s.status(), e),
                 ControllerError::Rt(r) => fail(crate::status::rt_status(r), e),
+                ControllerError::Thread(_) => fail(fp_status::FP_STATUS_UNAVAILABLE, e),
                 _ => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
             })?;
         give(out, fp_controller { controller });
@@ -283,9 +284,10 @@ pub unsafe extern "C" fn fp_controller_tick(
 
 /// Waits up to `timeout_ns` for the inference in flight, so that the next tick can use its
 /// chunk: for start-up (push an observation, wait, then start the control loop) and for
-/// tests. `FP_STATUS_OK` when a chunk is ready for the next tick; `FP_STATUS_TIMEOUT`
-/// otherwise (nothing requested, still running, or the inference failed). The control
-/// loop itself never needs it: `fp_controller_tick` does not wait.
+/// tests. `FP_STATUS_OK` when the next tick gives a fresh action (a chunk arrived, or with
+/// nothing in flight the current chunk has actions left); `FP_STATUS_TIMEOUT` otherwise
+/// (still running, the inference failed, or nothing requested and no actions left). The
+/// control loop itself never needs it: `fp_controller_tick` does not wait.
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_wait_ready(
     controller: *mut fp_controller,
@@ -311,7 +313,10 @@ pub unsafe extern "C" fn fp_controller_stats(
 ) -> fp_status {
     checked(|| {
         let c = unsafe { need(controller, "controller") }?;
-        unsafe { need(out.cast_const(), "out") }?;
+        // No reference to `out`: an older caller's struct is smaller than ours.
+        if out.is_null() {
+            return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`out` is NULL"));
+        }
         let s = c.controller.stats();
         let ns = |d: std::time::Duration| d.as_nanos().min(u64::MAX as u128) as u64;
         let stats = fp_controller_stats {

@@ -58,7 +58,8 @@ thread_local! {
 fn set_error(message: impl std::fmt::Display) {
     let text = message.to_string().replace('\0', " ");
     let c = CString::new(text).unwrap_or_default();
-    LAST_ERROR.with(|e| *e.borrow_mut() = LastError::Owned(c));
+    // try_with: a call from a thread-local destructor must not panic across the ABI.
+    let _ = LAST_ERROR.try_with(|e| *e.borrow_mut() = LastError::Owned(c));
 }
 
 /// Records `message` for `fp_last_error()` and returns `status`.
@@ -69,7 +70,7 @@ fn fail(status: fp_status, message: impl std::fmt::Display) -> fp_status {
 
 /// Like [`fail`] with a static message: allocates nothing.
 fn fail_static(status: fp_status, message: &'static CStr) -> fp_status {
-    LAST_ERROR.with(|e| *e.borrow_mut() = LastError::Static(message));
+    let _ = LAST_ERROR.try_with(|e| *e.borrow_mut() = LastError::Static(message));
     status
 }
 
@@ -184,7 +185,7 @@ fn struct_size_of<T>(ptr: *const T) -> usize {
 
 /// A caller's versioned struct (options): the bytes its `struct_size` covers over
 /// `defaults`, the fields it does not know from `defaults`. NULL gives `defaults`. A size
-/// below `min_size` (the first versioned layout) is `FP_STATUS_INVALID_ARGUMENT`.
+/// that is not a published layout ([`check_size`]) is `FP_STATUS_INVALID_ARGUMENT`.
 ///
 /// # Safety
 /// `ptr` is NULL or valid for reads of its `struct_size` bytes.
@@ -198,7 +199,7 @@ unsafe fn read_sized<T: Copy>(
         return Ok(defaults);
     }
     let size = struct_size_of(ptr);
-    check_size(size, min_size, name)?;
+    check_size::<T>(size, min_size, name)?;
     let mut value = defaults;
     let n = size.min(std::mem::size_of::<T>());
     // SAFETY: `ptr` holds `size >= n` readable bytes; `value` is a T of at least `n`.
@@ -207,8 +208,8 @@ unsafe fn read_sized<T: Copy>(
 }
 
 /// Writes `value` into the caller's versioned struct (stats, info): only the bytes its
-/// `struct_size` covers, keeping that size. A size below `min_size` is refused and
-/// nothing is written.
+/// `struct_size` covers, keeping that size. A size that is not a published layout
+/// ([`check_size`]) is refused and nothing is written.
 ///
 /// # Safety
 /// `out` is valid for writes of its `struct_size` bytes.
@@ -219,7 +220,7 @@ unsafe fn write_sized<T: Copy>(
     name: &str,
 ) -> Result<(), fp_status> {
     let size = struct_size_of(out);
-    check_size(size, min_size, name)?;
+    check_size::<T>(size, min_size, name)?;
     let n = size.min(std::mem::size_of::<T>());
     let header = std::mem::size_of::<usize>();
     // SAFETY: `out` holds `size >= n >= header` writable bytes; the caller's struct_size
@@ -234,12 +235,16 @@ unsafe fn write_sized<T: Copy>(
     Ok(())
 }
 
-fn check_size(size: usize, min_size: usize, name: &str) -> Result<(), fp_status> {
-    if size < min_size {
+/// A versioned struct's size must be one of its published layouts: the first one
+/// (`min_size`) or at least this library's (a newer caller's; its extra fields are not
+/// ours). A size in between would split a field between the caller's bytes and ours.
+fn check_size<T>(size: usize, min_size: usize, name: &str) -> Result<(), fp_status> {
+    let full = std::mem::size_of::<T>();
+    if size != min_size && size < full {
         return Err(fail(
             fp_status::FP_STATUS_INVALID_ARGUMENT,
             format!(
-                "{name}.struct_size is {size}, at least {min_size} expected: set it to sizeof({name}) (the _default() functions do)"
+                "{name}.struct_size is {size}: expected sizeof({name}) = {full} (or {min_size}, its first layout); the _default() functions set it"
             ),
         ));
     }
@@ -271,10 +276,12 @@ pub extern "C" fn fp_abi_version() -> u32 {
 /// next failing call on this thread; "" when none failed).
 #[no_mangle]
 pub extern "C" fn fp_last_error() -> *const c_char {
-    LAST_ERROR.with(|e| match &*e.borrow() {
-        LastError::Static(s) => s.as_ptr(),
-        LastError::Owned(s) => s.as_ptr(),
-    })
+    LAST_ERROR
+        .try_with(|e| match &*e.borrow() {
+            LastError::Static(s) => s.as_ptr(),
+            LastError::Owned(s) => s.as_ptr(),
+        })
+        .unwrap_or(c"".as_ptr())
 }
 
 const _: () = assert!(
@@ -334,7 +341,12 @@ mod tests {
                 new: 99
             }
         );
-        // Too small, or NULL.
+        // Between the two layouts (it would split `new`), too small, or NULL.
+        let between = Grown {
+            struct_size: min + 2,
+            ..old_caller
+        };
+        assert!(unsafe { read_sized(&between, defaults, min, "grown") }.is_err());
         let tiny = Grown {
             struct_size: 4,
             ..old_caller
