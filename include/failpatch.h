@@ -72,24 +72,6 @@
 #define FP_ROUTE_EXPERT 2
 
 /**
- * Engine for the policy graphs.
- */
-enum fp_backend {
-  /**
-   * tract (pure Rust, the default).
-   */
-  FP_BACKEND_TRACT = 0,
-  /**
-   * ONNX Runtime (library from ORT_DYLIB_PATH or a venv's onnxruntime wheel).
-   */
-  FP_BACKEND_ORT = 1,
-  /**
-   * A policy-backend plugin (contract 5): set `plugin` to "PATH[?config]".
-   */
-  FP_BACKEND_PLUGIN = 2,
-};
-
-/**
  * Result of every fallible call. Values are stable: they never change meaning, and
  * retired values stay reserved.
  */
@@ -146,6 +128,24 @@ enum fp_status {
 };
 
 /**
+ * Where a tick's action came from.
+ */
+enum fp_tick_status {
+  /**
+   * A fresh action of the current chunk.
+   */
+  FP_TICK_OK = 0,
+  /**
+   * No chunk yet: push an observation and keep ticking; the output is untouched.
+   */
+  FP_TICK_NOT_READY = 1,
+  /**
+   * The chunk ran out before the next arrived: the last action is repeated.
+   */
+  FP_TICK_HELD = 2,
+};
+
+/**
  * Element type of an input tensor.
  */
 enum fp_dtype {
@@ -176,21 +176,21 @@ enum fp_dtype {
 };
 
 /**
- * Where a tick's action came from.
+ * Engine for the policy graphs.
  */
-enum fp_tick_status {
+enum fp_backend {
   /**
-   * A fresh action of the current chunk.
+   * tract (pure Rust, the default).
    */
-  FP_TICK_OK = 0,
+  FP_BACKEND_TRACT = 0,
   /**
-   * No chunk yet: push an observation and keep ticking; the output is untouched.
+   * ONNX Runtime (library from ORT_DYLIB_PATH or a venv's onnxruntime wheel).
    */
-  FP_TICK_NOT_READY = 1,
+  FP_BACKEND_ORT = 1,
   /**
-   * The chunk ran out before the next arrived: the last action is repeated.
+   * A policy-backend plugin (contract 5): set `plugin` to "PATH[?config]".
    */
-  FP_TICK_HELD = 2,
+  FP_BACKEND_PLUGIN = 2,
 };
 
 /**
@@ -285,9 +285,9 @@ struct fp_controller_options {
    */
   uint64_t seed;
   /**
-   * The engine.
+   * The engine: an `fp_backend` value (an integer field, checked on use).
    */
-  enum fp_backend backend;
+  uint32_t backend;
   /**
    * For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
    */
@@ -333,9 +333,10 @@ struct fp_tensor {
    */
   const char *name;
   /**
-   * Element type.
+   * Element type: an `fp_dtype` value (an integer field, so that any value a caller
+   * stores is checked, never trusted as a Rust enum).
    */
-  enum fp_dtype dtype;
+  uint32_t dtype;
   /**
    * Dimensions (`rank` values).
    */
@@ -428,9 +429,9 @@ struct fp_policy_options {
    */
   size_t struct_size;
   /**
-   * The engine.
+   * The engine: an `fp_backend` value (an integer field, checked on use).
    */
-  enum fp_backend backend;
+  uint32_t backend;
   /**
    * For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
    */

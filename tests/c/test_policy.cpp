@@ -137,6 +137,11 @@ void test_load_and_dims(const std::string &dir, const std::string &workdir) {
 
   const fp_policy_options defaults = fp_policy_options_default();
   CHECK(defaults.backend == FP_BACKEND_TRACT, "default backend %d", int(defaults.backend));
+  // A backend value that no FP_BACKEND_* names is refused (it is never trusted as an enum).
+  fp_policy_options unknown = defaults;
+  unknown.backend = 99;
+  CHECK_STATUS(fp_policy_load(dir.c_str(), &unknown, &p), FP_STATUS_INVALID_ARGUMENT);
+  CHECK(std::strstr(fp_last_error(), "backend") != nullptr, "message %s", fp_last_error());
   p = nullptr;
   CHECK_STATUS(fp_policy_load(dir.c_str(), &defaults, &p), FP_STATUS_OK);
   struct fp_policy_dims d{};
@@ -314,6 +319,11 @@ void test_infer(const std::string &dir, const std::string &reb_path,
     t[2].byte_len = L * 4;
     expect_fail("wrong dtype", FP_STATUS_SHAPE_MISMATCH, t.data(), 4);
     CHECK(std::strstr(fp_last_error(), "lang_tokens") != nullptr, "message %s", fp_last_error());
+  }
+  {
+    auto t = inputs;
+    t[2].dtype = 77;  // no fp_dtype: refused by value
+    expect_fail("unknown dtype", FP_STATUS_SHAPE_MISMATCH, t.data(), 4);
   }
   {
     auto t = inputs;

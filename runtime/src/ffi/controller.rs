@@ -36,8 +36,8 @@ pub struct fp_controller_options {
     pub blend: bool,
     /// Seed of the noise (chunk k uses seed + k).
     pub seed: u64,
-    /// The engine.
-    pub backend: fp_backend,
+    /// The engine: an `fp_backend` value (an integer field, checked on use).
+    pub backend: u32,
     /// For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
     pub plugin: *const c_char,
     /// Action-chunk service (contract 3, e.g. "failpatch/actions") on which the inference
@@ -134,7 +134,7 @@ pub extern "C" fn fp_controller_options_default() -> fp_controller_options {
         lead,
         blend: d.blend,
         seed: d.seed,
-        backend: fp_backend::FP_BACKEND_TRACT,
+        backend: fp_backend::FP_BACKEND_TRACT as u32,
         plugin: std::ptr::null(),
         chunk_service: std::ptr::null(),
         patcher: std::ptr::null(),

@@ -33,8 +33,9 @@ pub enum fp_dtype {
 pub struct fp_tensor {
     /// Input name, NUL-terminated (as in the policy's manifest).
     pub name: *const c_char,
-    /// Element type.
-    pub dtype: fp_dtype,
+    /// Element type: an `fp_dtype` value (an integer field, so that any value a caller
+    /// stores is checked, never trusted as a Rust enum).
+    pub dtype: u32,
     /// Dimensions (`rank` values).
     pub shape: *const i64,
     /// Number of dimensions.
@@ -65,8 +66,8 @@ pub enum fp_backend {
 pub struct fp_policy_options {
     /// `sizeof(fp_policy_options)` as the caller was compiled (set by the default).
     pub struct_size: usize,
-    /// The engine.
-    pub backend: fp_backend,
+    /// The engine: an `fp_backend` value (an integer field, checked on use).
+    pub backend: u32,
     /// For `FP_BACKEND_PLUGIN`: the shared library, "PATH[?config]" (NUL-terminated).
     pub plugin: *const c_char,
 }
@@ -103,7 +104,7 @@ versioned!(fp_policy_options);
 pub extern "C" fn fp_policy_options_default() -> fp_policy_options {
     fp_policy_options {
         struct_size: std::mem::size_of::<fp_policy_options>(),
-        backend: fp_backend::FP_BACKEND_TRACT,
+        backend: fp_backend::FP_BACKEND_TRACT as u32,
         plugin: std::ptr::null(),
     }
 }
@@ -111,14 +112,23 @@ pub extern "C" fn fp_policy_options_default() -> fp_policy_options {
 /// Loads a policy on the backend the options name.
 pub(super) fn load_policy(
     dir: &str,
-    backend: fp_backend,
+    backend: u32,
     plugin: *const c_char,
 ) -> Result<Policy, fp_status> {
     let dir = std::path::Path::new(dir);
+    const TRACT: u32 = fp_backend::FP_BACKEND_TRACT as u32;
+    const ORT: u32 = fp_backend::FP_BACKEND_ORT as u32;
+    const PLUGIN: u32 = fp_backend::FP_BACKEND_PLUGIN as u32;
     let policy = match backend {
-        fp_backend::FP_BACKEND_TRACT => Policy::load(dir, BackendKind::Tract),
-        fp_backend::FP_BACKEND_ORT => Policy::load(dir, BackendKind::Ort),
-        fp_backend::FP_BACKEND_PLUGIN => Policy::load_plugin(dir, c_str(plugin, "options.plugin")?),
+        TRACT => Policy::load(dir, BackendKind::Tract),
+        ORT => Policy::load(dir, BackendKind::Ort),
+        PLUGIN => Policy::load_plugin(dir, c_str(plugin, "options.plugin")?),
+        other => {
+            return Err(fail(
+                fp_status::FP_STATUS_INVALID_ARGUMENT,
+                format!("options.backend {other} is not an FP_BACKEND_* value"),
+            ))
+        }
     };
     policy.map_err(|e| fail(policy_status(&e), e))
 }
@@ -226,15 +236,20 @@ pub(super) unsafe fn read_inputs(
                 t.shape
             )));
         }
+        const F32: u32 = fp_dtype::FP_DTYPE_F32 as u32;
+        const F16: u32 = fp_dtype::FP_DTYPE_F16 as u32;
+        const I64: u32 = fp_dtype::FP_DTYPE_I64 as u32;
+        const I32: u32 = fp_dtype::FP_DTYPE_I32 as u32;
+        const BOOL: u32 = fp_dtype::FP_DTYPE_BOOL as u32;
         let expected = match (&t.data, g.dtype) {
-            (TensorData::F32(_), fp_dtype::FP_DTYPE_F32) => ElemType::F32,
-            (TensorData::F16(_), fp_dtype::FP_DTYPE_F16) => ElemType::F16,
-            (TensorData::I64(_), fp_dtype::FP_DTYPE_I64) => ElemType::I64,
-            (TensorData::I32(_), fp_dtype::FP_DTYPE_I32) => ElemType::I32,
-            (TensorData::Bool(_), fp_dtype::FP_DTYPE_BOOL) => ElemType::Bool,
+            (TensorData::F32(_), F32) => ElemType::F32,
+            (TensorData::F16(_), F16) => ElemType::F16,
+            (TensorData::I64(_), I64) => ElemType::I64,
+            (TensorData::I32(_), I32) => ElemType::I32,
+            (TensorData::Bool(_), BOOL) => ElemType::Bool,
             _ => {
                 return Err(mismatch(format!(
-                    "dtype {:?} given, the manifest says {}",
+                    "dtype {} given (an fp_dtype value), the manifest says {}",
                     g.dtype,
                     t.data.dtype().name()
                 )))

@@ -260,8 +260,8 @@ impl Surface for CAbi {
     ) -> Result<ChunkOut, String> {
         let mut options = fp_policy_options_default();
         options.backend = match backend {
-            BackendKind::Tract => fp_backend::FP_BACKEND_TRACT,
-            BackendKind::Ort => fp_backend::FP_BACKEND_ORT,
+            BackendKind::Tract => fp_backend::FP_BACKEND_TRACT as u32,
+            BackendKind::Ort => fp_backend::FP_BACKEND_ORT as u32,
         };
         let mut handle = std::ptr::null_mut();
         // SAFETY: a NUL-terminated path, default options, a valid out pointer.
@@ -326,7 +326,7 @@ impl Surface for CAbi {
                 };
                 fp_tensor {
                     name: names[i].as_ptr(),
-                    dtype,
+                    dtype: dtype as u32,
                     shape: shapes[i].as_ptr(),
                     rank: shapes[i].len(),
                     data,
