@@ -17,6 +17,7 @@
 //   WORKDIR          writable directory
 // Exit status 0 when every check passed; each failure prints one line.
 #include "failpatch.hpp"  // first: the wrapper includes what it needs
+#include "check.hpp"
 
 #include <unistd.h>
 
@@ -61,23 +62,6 @@ const bool counted = counting_allocations();
 // No C++ allocation since `before` (vacuous when they cannot be counted).
 bool no_allocation_since(long before) { return !counted || cxx_allocations == before; }
 
-int failures = 0;
-int checks = 0;
-
-template <typename... Args>
-void check(bool cond, const char *what, int line, const char *fmt = "", Args... args) {
-  checks++;
-  if (cond) return;
-  failures++;
-  std::fprintf(stderr, "FAIL %s:%d: %s: ", __FILE__, line, what);
-  if constexpr (sizeof...(Args) == 0) {
-    std::fputs(fmt, stderr);
-  } else {
-    std::fprintf(stderr, fmt, args...);
-  }
-  std::fputc('\n', stderr);
-}
-#define CHECK(cond, ...) check((cond), #cond, __LINE__, ##__VA_ARGS__)
 
 // An fp::Status (or fp_status) with the code `want`.
 void check_code(const fp::Status &got, fp_status want, const char *call, int line) {

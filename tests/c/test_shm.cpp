@@ -20,6 +20,7 @@
 // "done" on stdin; on "fp-test: restart-sidecar" it starts a new one and answers "done".
 // Exit status 0 when every check passed; each failure prints one line.
 #include "failpatch.h"
+#include "check.hpp"
 #include "st_mini.h"
 
 #include <time.h>
@@ -37,23 +38,6 @@
 
 namespace {
 
-int failures = 0;
-int checks = 0;
-
-template <typename... Args>
-void check(bool cond, const char *what, int line, const char *fmt = "", Args... args) {
-  checks++;
-  if (cond) return;
-  failures++;
-  std::fprintf(stderr, "FAIL %s:%d: %s: ", __FILE__, line, what);
-  if constexpr (sizeof...(Args) == 0) {
-    std::fputs(fmt, stderr);
-  } else {
-    std::fprintf(stderr, fmt, args...);
-  }
-  std::fputc('\n', stderr);
-}
-#define CHECK(cond, ...) check((cond), #cond, __LINE__, ##__VA_ARGS__)
 
 void check_status(fp_status got, fp_status want, const char *call, int line) {
   checks++;
