@@ -313,10 +313,6 @@ pub unsafe extern "C" fn fp_controller_stats(
 ) -> fp_status {
     checked(|| {
         let c = unsafe { need(controller, "controller") }?;
-        // No reference to `out`: an older caller's struct is smaller than ours.
-        if out.is_null() {
-            return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`out` is NULL"));
-        }
         let s = c.controller.stats();
         let ns = |d: std::time::Duration| d.as_nanos().min(u64::MAX as u128) as u64;
         let stats = fp_controller_stats {

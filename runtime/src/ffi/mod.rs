@@ -212,13 +212,18 @@ unsafe fn read_sized<T: Copy>(
 /// ([`check_size`]) is refused and nothing is written.
 ///
 /// # Safety
-/// `out` is valid for writes of its `struct_size` bytes.
+/// `out` is NULL (`FP_STATUS_NULL_POINTER`) or valid for writes of its `struct_size`
+/// bytes.
 unsafe fn write_sized<T: Copy>(
     out: *mut T,
     value: T,
     min_size: usize,
     name: &str,
 ) -> Result<(), fp_status> {
+    // No reference to `out` is ever formed: an older caller's struct is smaller than T.
+    if out.is_null() {
+        return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`out` is NULL"));
+    }
     let size = struct_size_of(out);
     check_size::<T>(size, min_size, name)?;
     let n = size.min(std::mem::size_of::<T>());

@@ -166,10 +166,6 @@ fn bf16_kernel_name(kernel: Bf16Kernel) -> &'static CStr {
 pub unsafe extern "C" fn fp_reb_info(reb: *const fp_reb, out: *mut fp_reb_info) -> fp_status {
     checked(|| {
         let reb = &unsafe { need(reb, "reb") }?.reb;
-        // No reference to `out`: a caller's struct may be smaller than ours.
-        if out.is_null() {
-            return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`out` is NULL"));
-        }
         let info = fp_reb_info {
             struct_size: std::mem::size_of::<fp_reb_info>(),
             dims: dims(reb),
