@@ -280,6 +280,32 @@ class StepGraph(nn.Module):
         return hidden[:, -m.config.chunk_size:].to(torch.float32)
 
 
+def _linear_t_forward(self, x):
+    y = torch.matmul(x, self.weight_t)
+    return y if self.bias is None else y + self.bias
+
+
+def pretranspose_linears(model):
+    """Store every used nn.Linear's weight as W^T [in, out] and compute x @ W^T (+ b).
+
+    torch's exporter writes nn.Linear on 3-D inputs as MatMul(x, Transpose(W)); constant
+    folding then stores a transposed copy of every weight while the original is alive,
+    which doubles the memory of the export (the 3.35 B model would need ~27 GB). With W^T
+    stored once, the graph has MatMul(x, W^T) on the initializer directly. `weight` stays
+    readable (a transposed view) for LeRobot's dtype checks. The LM heads (unused by pi0.5;
+    PaliGemma's is tied to the embedding table) are left alone.
+    """
+    import types
+    for name, mod in model.named_modules():
+        if not isinstance(mod, nn.Linear) or name.endswith("lm_head"):
+            continue
+        wt = nn.Parameter(mod.weight.detach().t().contiguous(), requires_grad=False)
+        del mod.weight
+        mod.register_parameter("weight_t", wt)
+        mod.weight = wt.t()
+        mod.forward = types.MethodType(_linear_t_forward, mod)
+
+
 def _set_eager(model):
     pwe = model.paligemma_with_expert
     for cfg in (pwe.paligemma.language_model.config, pwe.gemma_expert.model.config,
@@ -414,6 +440,9 @@ def export_lerobot_pi05(policy_dir, out_dir, tokenizer=None, pad_token=None, log
     _check_quantiles(norm_maps, cfg)
     model = policy.model
     _set_eager(model)
+    W = model.action_out_proj.weight.detach().to(torch.float32).numpy().copy()
+    b = model.action_out_proj.bias.detach().to(torch.float32).numpy().copy()
+    pretranspose_linears(model)
 
     image_keys = list(cfg.image_features)
     if not image_keys:
@@ -459,8 +488,6 @@ def export_lerobot_pi05(policy_dir, out_dir, tokenizer=None, pad_token=None, log
                           ["action_hidden"])
 
     from safetensors.numpy import save_file
-    W = model.action_out_proj.weight.detach().to(torch.float32).numpy()
-    b = model.action_out_proj.bias.detach().to(torch.float32).numpy()
     save_file({"action_proj.weight": np.ascontiguousarray(W),
                "action_proj.bias": np.ascontiguousarray(b)},
               str(out_dir / "action_proj.safetensors"))
