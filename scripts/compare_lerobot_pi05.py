@@ -172,10 +172,10 @@ def err(a, b):
             float(d.max() / np.abs(b).max()))
 
 
-def run_ort(out, inputs, noise, man):
+def run_ort(out, inputs, noise, man, threads=1, session_options=None):
     import onnxruntime as ort
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
+    so = session_options or ort.SessionOptions()
+    so.intra_op_num_threads = threads
     pre = ort.InferenceSession(str(out / man["prefix"]), so, providers=["CPUExecutionProvider"])
     st = ort.InferenceSession(str(out / man["step"]), so, providers=["CPUExecutionProvider"])
     from safetensors.numpy import load_file

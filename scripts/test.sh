@@ -55,6 +55,9 @@ cargo fmt --all --check
 cargo clippy --workspace --all-targets --profile "$profile" --locked -- -D warnings
 .venv/bin/python tests/reference/test_reference.py
 .venv/bin/python tests/reference/test_policy_reference.py
+# failpatch-export: the manifest writer, the openpi overlay, the CLI errors (no torch here;
+# scripts/compare_lerobot_pi05.py checks the exporter against LeRobot, outside CI).
+.venv/bin/python tests/reference/test_export_manifest.py
 # libfailpatch (.so/.a) and the CLI for tests/c_abi.rs, the cdylib runtime/tests/plugin.rs
 # loads, the trainer binary: the nested builds of those tests are then no-ops.
 cargo build --workspace --profile "$profile" --locked

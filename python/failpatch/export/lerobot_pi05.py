@@ -334,9 +334,10 @@ def _onnx_export(module, args, path, input_names, output_names):
                           do_constant_folding=True, dynamo=False)
 
 
-def _consolidate_external(src, dst, data_name):
+def _consolidate_external(src, dst, data_name, remove_src=False):
     """Rewrite an ONNX model whose tensors sit in many external files (torch's layout for
-    > 2 GB) as dst + one data file, streaming tensor by tensor."""
+    > 2 GB) as dst + one data file, streaming tensor by tensor (remove_src: delete each
+    source file once copied, so the disk holds the weights about once)."""
     import onnx
     from onnx.external_data_helper import ExternalDataInfo, set_external_data
 
@@ -365,6 +366,8 @@ def _consolidate_external(src, dst, data_name):
                     if info.offset:
                         f.seek(info.offset)
                     raw = f.read(info.length) if info.length else f.read()
+                if remove_src and not info.offset:
+                    os.remove(src.parent / info.location)
             pad = (-offset) % 64
             out.write(b"\0" * pad)
             offset += pad
@@ -386,7 +389,8 @@ def export_graph(module, args, out_dir, name, input_names, output_names):
         return [name]
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=f".{name}.") as tmp:
         _onnx_export(module, args, Path(tmp) / name, input_names, output_names)
-        _consolidate_external(Path(tmp) / name, out_dir / name, name + ".data")
+        _consolidate_external(Path(tmp) / name, out_dir / name, name + ".data",
+                              remove_src=True)
     return [name, name + ".data"]
 
 
