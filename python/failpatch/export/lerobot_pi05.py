@@ -120,6 +120,8 @@ def load_pi05(policy_dir):
     cfg.gradient_checkpointing = False
     policy = PI05Policy(cfg)
     policy.eval()
+    # the expert's LM head is never used by pi0.5 (1 GB at full size): drop it
+    policy.model.paligemma_with_expert.gemma_expert.lm_head = nn.Identity()
     params = policy.state_dict(keep_vars=True)  # every name, tied ones included
     weights = policy_dir / "model.safetensors"
     if not weights.exists():
@@ -130,6 +132,8 @@ def load_pi05(policy_dir):
         fixed = policy._fix_pytorch_state_dict_keys({k: k for k in keys}, cfg)  # key renames
         for new_key, old_key in fixed.items():
             name = new_key if new_key.startswith("model.") else f"model.{new_key}"
+            if name not in params and name.endswith("lm_head.weight"):
+                continue  # unused LM heads
             if name not in params:
                 raise KeyError(f"{weights}: tensor {old_key} has no place in the model ({name})")
             t = f.get_tensor(old_key)
