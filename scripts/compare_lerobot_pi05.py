@@ -345,7 +345,8 @@ def main():
             p = subprocess.run(cmd, capture_output=True, text=True)
             secs = time.perf_counter() - t0
             if p.returncode != 0:
-                print(f"failpatch run --backend {backend} failed: {p.stderr.strip()}")
+                msg = p.stderr.strip().split("  Stack backtrace:")[0]
+                print(f"failpatch run --backend {backend} failed: {msg[:600]}")
                 results[f"failpatch run {backend}"] = (None, secs)
                 continue
             results[f"failpatch run {backend}"] = (load_file(str(res))["actions_normalized"], secs)

@@ -38,7 +38,8 @@ from torch import nn
 from . import manifest as M
 
 OPSET = 17
-EXTERNAL_DATA_THRESHOLD = 1_800_000_000  # bytes of weights above which a graph uses external data
+# bytes of weights above which a graph keeps them in external data (env override for tests)
+EXTERNAL_DATA_THRESHOLD = int(os.environ.get("FAILPATCH_EXPORT_EXTERNAL_BYTES", 1_800_000_000))
 
 
 # --------------------------------------------------------------------------------------
@@ -343,25 +344,26 @@ def _consolidate_external(src, dst, data_name, remove_src=False):
     > 2 GB) as dst + one data file, streaming tensor by tensor (remove_src: delete each
     source file once copied, so the disk holds the weights about once)."""
     import onnx
-    from onnx.external_data_helper import ExternalDataInfo, set_external_data
+    from onnx.external_data_helper import ExternalDataInfo
 
     src, dst = Path(src), Path(dst)
     model = onnx.load(str(src), load_external_data=False)
     data_path = dst.parent / data_name
     offset = 0
     with open(data_path, "wb") as out:
-        def tensors(g):
+        def tensors(g):  # (tensor, is an initializer)
             for t in g.initializer:
-                yield t
+                yield t, True
             for n in g.node:
                 for a in n.attribute:
                     if a.HasField("t"):
-                        yield a.t
+                        yield a.t, False
                     for sg in list(a.graphs) + ([a.g] if a.HasField("g") else []):
                         yield from tensors(sg)
-        for t in tensors(model.graph):
+        for t, is_init in tensors(model.graph):
             if t.data_location != onnx.TensorProto.EXTERNAL:
-                if len(t.raw_data) < 1024:
+                # inline initializers move out too; Constant attributes stay inline
+                if not is_init or len(t.raw_data) < 1024:
                     continue
                 raw = t.raw_data
             else:
@@ -377,7 +379,10 @@ def _consolidate_external(src, dst, data_name, remove_src=False):
             offset += pad
             out.write(raw)
             del t.external_data[:]
-            set_external_data(t, location=data_name, offset=offset, length=len(raw))
+            for k, v in (("location", data_name), ("offset", str(offset)),
+                         ("length", str(len(raw)))):
+                e = t.external_data.add()
+                e.key, e.value = k, v
             t.data_location = onnx.TensorProto.EXTERNAL
             t.ClearField("raw_data")
             offset += len(raw)
