@@ -119,7 +119,12 @@ def load_pi05(policy_dir):
     cfg.dtype = "float32"
     cfg.compile_model = False
     cfg.gradient_checkpointing = False
-    policy = PI05Policy(cfg)
+    from transformers.modeling_utils import no_init_weights
+    with no_init_weights():  # every weight comes from the checkpoint (checked below)
+        policy = PI05Policy(cfg)
+    # post_init ties PaliGemma's LM head to its token embedding only when it initialises;
+    # checkpoints hold one of the two names (safetensors' save_model drops the other)
+    policy.model.paligemma_with_expert.paligemma.tie_weights()
     policy.eval()
     # the expert's LM head is never used by pi0.5 (1 GB at full size): drop it
     policy.model.paligemma_with_expert.gemma_expert.lm_head = nn.Identity()
