@@ -129,7 +129,6 @@ def build_checkpoint(ckpt, tok_path, arch, seed, chunk, n_steps):
 def make_processors(cfg, stats, tok_path):
     """make_pi05_pre_post_processors with our tokenizer instead of the Hub's PaliGemma one."""
     from lerobot.policies.pi05 import processor_pi05
-    from lerobot.processor import TokenizerProcessorStep
     from transformers import PreTrainedTokenizerFast
     from tokenizers import Tokenizer
 

@@ -3,7 +3,8 @@
 run one chunk in onnxruntime: export time, load time, chunk time, peak RSS, and the error
 against LeRobot's own sample_actions on the same inputs.
 
-Not for CI (torch, lerobot, openpi's transformers files, ~14 GB RAM per stage, ~30 GB disk):
+Not for CI (torch, lerobot, openpi's transformers files; measured peaks: build 18.2 GB RSS,
+export 18.4 GB, ort 10.8 GB; ~27 GB disk with --keep-checkpoint, 13 GB without):
 
     python scripts/scale_lerobot_pi05.py --openpi-src OPENPI_CHECKOUT --work /tmp/scale
 

@@ -25,7 +25,6 @@ failpatch.export.openpi_transformers); imported only when this module is.
 """
 import contextlib
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -445,7 +444,6 @@ def pad_id_of(tokenizer_path, pad_token=None):
 
 def export_lerobot_pi05(policy_dir, out_dir, tokenizer=None, pad_token=None, log=print):
     """Export; returns the manifest dict written to out_dir/policy.json."""
-    from lerobot.configs.types import FeatureType
     from lerobot.utils.constants import ACTION, OBS_STATE
 
     out_dir = Path(out_dir)
