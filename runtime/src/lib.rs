@@ -17,6 +17,7 @@ pub mod ffi;
 pub mod kernels;
 pub mod onnx_proto;
 pub mod policy;
+pub mod preprocess;
 pub mod reb;
 pub mod rt;
 pub mod shm;

@@ -1,5 +1,6 @@
 //! `policy.json`, the manifest of a frozen policy export (contract 2, `failpatch-policy`
-//! version 1).
+//! versions 1 and 2; version 2 adds `norm.formula` and the raw-input `preprocess` section,
+//! [`PreprocessSpec`]).
 //!
 //! ```json
 //! { "format": "failpatch-policy", "version": 1,
@@ -17,6 +18,7 @@
 //! `d -> A` MatMul/Gemm), and `action_proj` may be omitted when `W_v` is lifted from the
 //! step graph. Observation dtypes: `f32`, `f16`, `i64`, `i32`, `bool`.
 
+use super::preprocess_spec::PreprocessSpec;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -85,9 +87,39 @@ impl InputSpec {
     }
 }
 
+/// How the final normalised `x` becomes robot units, per dimension `j < len(q01)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum NormFormula {
+    /// openpi's (version 1's): `(x + 1) / 2 * (q99 - q01 + 1e-6) + q01`.
+    OpenPi,
+    /// LeRobot's `UnnormalizerProcessorStep` (QUANTILES): `d = q99 - q01`, `d = eps`
+    /// where `d == 0`, `(x + 1) * d / 2 + q01`.
+    Lerobot {
+        /// The divisor where `q99 == q01` (LeRobot's default 1e-8).
+        eps: f32,
+    },
+}
+
+impl NormFormula {
+    /// Unnormalises one value.
+    #[inline]
+    pub fn apply(self, x: f32, q01: f32, q99: f32) -> f32 {
+        match self {
+            NormFormula::OpenPi => (x + 1.0) / 2.0 * (q99 - q01 + 1e-6) + q01,
+            NormFormula::Lerobot { eps } => {
+                let d = q99 - q01;
+                let d = if d == 0.0 { eps } else { d };
+                (x + 1.0) * d / 2.0 + q01
+            }
+        }
+    }
+}
+
 /// The parsed manifest.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Manifest {
+    /// The manifest version (1 or 2).
+    pub version: u32,
     /// H: action steps per chunk.
     pub horizon: usize,
     /// A: model action width.
@@ -112,8 +144,12 @@ pub struct Manifest {
     pub q01: Vec<f32>,
     /// Quantile `q99` per normalised dimension.
     pub q99: Vec<f32>,
+    /// The unnormalisation of the actions.
+    pub norm_formula: NormFormula,
     /// The action columns the robot receives, in order.
     pub robot_action_dims: Vec<usize>,
+    /// How raw robot inputs become the observation (version 2; None = tensors only).
+    pub preprocess: Option<PreprocessSpec>,
 }
 
 /// Why a manifest could not be read.
@@ -229,16 +265,17 @@ impl Manifest {
                 ))
             }
         }
-        match json.get("version") {
+        let version = match json.get("version") {
             None => return Err(missing("version")),
-            Some(v) if v.as_u64() == Some(1) || v.as_str() == Some("1") => {}
+            Some(v) if v.as_u64() == Some(1) || v.as_str() == Some("1") => 1,
+            Some(v) if v.as_u64() == Some(2) || v.as_str() == Some("2") => 2,
             Some(other) => {
                 return Err(invalid(
                     "version",
-                    format!("this runtime reads version 1, found {other}"),
+                    format!("this runtime reads versions 1 and 2, found {other}"),
                 ))
             }
-        }
+        };
         let horizon = positive(json, "horizon")?;
         let action_dim = positive(json, "action_dim")?;
         let hidden_dim = positive(json, "hidden_dim")?;
@@ -316,6 +353,30 @@ impl Manifest {
                 format!("q01 ({}) and q99 ({}) must have the same length, at most action_dim = {action_dim}", q01.len(), q99.len()),
             ));
         }
+        let norm_formula = match norm.get("formula") {
+            None | Some(Value::Null) => NormFormula::OpenPi,
+            Some(_) if version == 1 => {
+                return Err(invalid("norm.formula", "needs manifest version 2"))
+            }
+            Some(Value::String(s)) if s == "openpi" => NormFormula::OpenPi,
+            Some(Value::String(s)) if s == "lerobot" => {
+                let eps = match norm.get("eps") {
+                    None | Some(Value::Null) => 1e-8,
+                    Some(v) => v
+                        .as_f64()
+                        .map(|x| x as f32)
+                        .filter(|x| x.is_finite() && *x > 0.0)
+                        .ok_or_else(|| invalid("norm.eps", "expected a positive number"))?,
+                };
+                NormFormula::Lerobot { eps }
+            }
+            Some(other) => {
+                return Err(invalid(
+                    "norm.formula",
+                    format!("expected \"openpi\" or \"lerobot\", found {other}"),
+                ))
+            }
+        };
         let dims = json
             .get("robot_action_dims")
             .ok_or_else(|| missing("robot_action_dims"))?;
@@ -339,7 +400,15 @@ impl Manifest {
                 format!("column {bad} is outside 0..{action_dim}"),
             ));
         }
+        let preprocess = match json.get("preprocess") {
+            None | Some(Value::Null) => None,
+            Some(_) if version == 1 => {
+                return Err(invalid("preprocess", "needs manifest version 2"))
+            }
+            Some(p) => Some(PreprocessSpec::from_json(p, &observation)?),
+        };
         Ok(Self {
+            version,
             horizon,
             action_dim,
             hidden_dim,
@@ -352,7 +421,9 @@ impl Manifest {
             observation,
             q01,
             q99,
+            norm_formula,
             robot_action_dims,
+            preprocess,
         })
     }
 }

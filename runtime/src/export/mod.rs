@@ -6,7 +6,11 @@
 pub mod graph;
 pub mod manifest;
 pub mod observation;
+pub mod preprocess_spec;
 
 pub use graph::{GraphError, LiftedProjection, PreparedGraph};
-pub use manifest::{ElemType, InputSpec, Manifest, ManifestError};
+pub use manifest::{ElemType, InputSpec, Manifest, ManifestError, NormFormula};
 pub use observation::{InputTensor, Observation, ObservationError, TensorData};
+pub use preprocess_spec::{
+    ImageSpec, PaddingSide, PreprocessSpec, ResizeMode, StateSpec, TokenizerSpec,
+};

@@ -531,7 +531,7 @@ impl Policy {
             for &j in robot {
                 let x = row[j];
                 chunk.actions.push(match (m.q01.get(j), m.q99.get(j)) {
-                    (Some(&lo), Some(&hi)) => (x + 1.0) / 2.0 * (hi - lo + 1e-6) + lo,
+                    (Some(&lo), Some(&hi)) => m.norm_formula.apply(x, lo, hi),
                     _ => x,
                 });
             }
