@@ -6,6 +6,7 @@
 use clap::{Parser, Subcommand, ValueEnum};
 use failpatch::backend::BackendKind;
 use failpatch::policy::{InputTensor, Noise, Observation, Policy, PolicyExport, TensorData};
+use failpatch::preprocess::{Frame, RawObservation};
 use failpatch::reb::{InitOptions, WeightDtype};
 use failpatch::rt::ThreadPlacement;
 use failpatch::shm::{routes_field, ChunkPublisher, PublishedChunk, Sidecar, SidecarOptions};
@@ -190,9 +191,20 @@ struct RunArgs {
     /// A REB to patch every denoising step with (Top-1); without it the base policy runs.
     #[arg(long)]
     reb: Option<PathBuf>,
-    /// Observation tensors by name (safetensors).
+    /// Observation tensors by name (safetensors). Or raw inputs instead (a policy whose
+    /// manifest declares `preprocess`): --image, --state, --task.
+    #[arg(long, conflicts_with_all = ["image", "state", "task"], required_unless_present = "task")]
+    obs: Option<PathBuf>,
+    /// A camera frame, CAMERA=frame.png (8-bit RGB PNG, any size), e.g.
+    /// observation.images.base_0_rgb=front.png; repeat per camera.
+    #[arg(long, value_name = "CAMERA=PNG")]
+    image: Vec<String>,
+    /// The joint state in robot units, comma-separated.
+    #[arg(long, allow_hyphen_values = true)]
+    state: Option<String>,
+    /// The task instruction.
     #[arg(long)]
-    obs: PathBuf,
+    task: Option<String>,
     /// `noise` f32 [1,H,A] (safetensors); without it, N(0, I) from --seed.
     #[arg(long)]
     noise: Option<PathBuf>,
@@ -442,11 +454,69 @@ fn init_logging() {
         .try_init();
 }
 
+/// An 8-bit PNG as (height, width, channels, HWC bytes); 16-bit samples are cut to 8 and
+/// palettes expanded, other layouts keep their channel count (RGBA is 4).
+fn read_png(path: &Path) -> Result<(usize, usize, usize, Vec<u8>), String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let file = std::fs::File::open(path).map_err(|e| err(&e))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| err(&e))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| err(&"the image is too large"))?;
+    let mut buf = vec![0u8; size];
+    let info = reader.next_frame(&mut buf).map_err(|e| err(&e))?;
+    buf.truncate(info.buffer_size());
+    let channels = info.color_type.samples();
+    Ok((info.height as usize, info.width as usize, channels, buf))
+}
+
+/// The observation from --image/--state/--task through the manifest's `preprocess` stage.
+fn raw_observation(policy: &Policy, args: &RunArgs) -> Result<Observation, String> {
+    let mut pre = policy.preprocessor().map_err(|e| e.to_string())?;
+    let mut frames = Vec::with_capacity(args.image.len());
+    for spec in &args.image {
+        let (camera, file) = spec
+            .split_once('=')
+            .ok_or_else(|| format!("--image {spec}: expected CAMERA=frame.png"))?;
+        let (h, w, c, data) = read_png(Path::new(file))?;
+        frames.push((camera.to_string(), h, w, c, data));
+    }
+    let frames: Vec<Frame<'_>> = frames
+        .iter()
+        .map(|(camera, height, width, channels, data)| Frame {
+            camera,
+            height: *height,
+            width: *width,
+            channels: *channels,
+            data,
+        })
+        .collect();
+    let state = match &args.state {
+        Some(list) => Some(
+            list.split(',')
+                .map(|v| {
+                    v.trim()
+                        .parse::<f32>()
+                        .map_err(|_| format!("--state: `{v}` is not a number"))
+                })
+                .collect::<Result<Vec<f32>, String>>()?,
+        ),
+        None => None,
+    };
+    let raw = RawObservation {
+        frames: &frames,
+        state: state.as_deref(),
+        task: args.task.as_deref().unwrap_or(""),
+    };
+    pre.observation(&raw).map_err(|e| e.to_string())
+}
+
 fn run(args: &RunArgs) -> Result<(), String> {
-    let (policy_dir, reb, obs, noise, seed, backend, out, publish) = (
+    let (policy_dir, reb, noise, seed, backend, out, publish) = (
         args.policy.as_path(),
         args.reb.as_deref(),
-        args.obs.as_path(),
         args.noise.as_deref(),
         args.seed,
         args.backend.as_str(),
@@ -455,7 +525,10 @@ fn run(args: &RunArgs) -> Result<(), String> {
     );
     let mut policy = load_policy(policy_dir, backend)?;
     let m = policy.manifest().clone();
-    let observation = Observation::load(obs, &m.observation).map_err(|e| e.to_string())?;
+    let observation = match &args.obs {
+        Some(obs) => Observation::load(obs, &m.observation).map_err(|e| e.to_string())?,
+        None => raw_observation(&policy, args)?,
+    };
     let noise_values = match noise {
         Some(path) => {
             let t = tensor_file::read_f32(path, "noise").map_err(|e| e.to_string())?;

@@ -460,3 +460,212 @@ fn bench_shm_roundtrip_writes_json_with_both_transports() {
         assert!(row["n"].as_u64() > Some(0), "{row}");
     }
 }
+
+/// `run --image --state --task` on a version-2 policy equals `run --obs` on the tensors
+/// LeRobot 0.4.4's own processors made from the same frame, state and task
+/// (runtime/tests/data/lerobot_pi05, written by tests/reference/lerobot_preprocess.py).
+#[test]
+fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
+    use failpatch_testkit::{write_test_policy, TestPolicyOptions};
+    use safetensors::{tensor::TensorView, Dtype, SafeTensors};
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/data/lerobot_pi05");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("lerobot.json")).unwrap()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let policy = dir.path().join("policy");
+    let mut pre = meta["preprocess"].clone();
+    let base = pre["images"][0].clone();
+    let camera = base["key"].as_str().unwrap().to_string();
+    pre["images"] = serde_json::json!([base]);
+    let options = TestPolicyOptions {
+        image: base["height"].as_u64().unwrap() as usize,
+        patch: 8,
+        lang: pre["tokenizer"]["max_length"].as_u64().unwrap() as usize,
+        vocab: 400,
+        ..TestPolicyOptions::small()
+    };
+    write_test_policy(&policy, &options).unwrap();
+    std::fs::copy(data.join("tokenizer.json"), policy.join("tokenizer.json")).unwrap();
+    let v1 = std::fs::read_to_string(policy.join("policy.json")).unwrap();
+    let mut manifest: serde_json::Value = serde_json::from_str(&v1).unwrap();
+    manifest["version"] = serde_json::json!(2);
+    manifest["preprocess"] = pre;
+    manifest["norm"] = meta["norm"].clone();
+    std::fs::write(policy.join("policy.json"), manifest.to_string()).unwrap();
+
+    let bytes = std::fs::read(data.join("lerobot.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let frame = st.tensor(&format!("case0.frame.{camera}")).unwrap();
+    let (h, w) = (frame.shape()[0] as u32, frame.shape()[1] as u32);
+    let png_path = dir.path().join("front.png");
+    let mut enc = png::Encoder::new(std::fs::File::create(&png_path).unwrap(), w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(frame.data())
+        .unwrap();
+    let state: Vec<String> = st
+        .tensor("case0.state")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()).to_string())
+        .collect();
+    let task = meta["cases"][0]["task"].as_str().unwrap();
+
+    // LeRobot's tensors under this policy's input names.
+    let obs_path = dir.path().join("obs.safetensors");
+    let pick = |name: &str| st.tensor(name).unwrap();
+    let (img, mask) = (
+        pick(&format!("case0.image.{camera}")),
+        pick(&format!("case0.mask.{camera}")),
+    );
+    let (tok, lmask) = (pick("case0.tokens"), pick("case0.lang_mask"));
+    let tensors = [
+        (
+            "image_0",
+            TensorView::new(Dtype::F32, img.shape().to_vec(), img.data()).unwrap(),
+        ),
+        (
+            "image_0_mask",
+            TensorView::new(Dtype::BOOL, mask.shape().to_vec(), mask.data()).unwrap(),
+        ),
+        (
+            "lang_tokens",
+            TensorView::new(Dtype::I64, tok.shape().to_vec(), tok.data()).unwrap(),
+        ),
+        (
+            "lang_mask",
+            TensorView::new(Dtype::BOOL, lmask.shape().to_vec(), lmask.data()).unwrap(),
+        ),
+    ];
+    safetensors::serialize_to_file(tensors, None, &obs_path).unwrap();
+
+    let image_arg = format!("{camera}={}", path(&png_path));
+    let state_arg = state.join(",");
+    let run_raw = |task: &str, out: &Path| {
+        let o = failpatch(&[
+            "run",
+            "--policy",
+            path(&policy),
+            "--image",
+            &image_arg,
+            "--state",
+            &state_arg,
+            "--task",
+            task,
+            "--seed",
+            "3",
+            "--out",
+            path(out),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let actions = |p: &Path| {
+        failpatch::tensor_file::read_f32(p, "actions")
+            .unwrap()
+            .values
+    };
+    let (raw_out, lr_out, other_out) = (
+        dir.path().join("raw.st"),
+        dir.path().join("lr.st"),
+        dir.path().join("other.st"),
+    );
+    run_raw(task, &raw_out);
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--obs",
+        path(&obs_path),
+        "--seed",
+        "3",
+        "--out",
+        path(&lr_out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_raw("open the drawer", &other_out);
+    let (ours, lerobot, other) = (actions(&raw_out), actions(&lr_out), actions(&other_out));
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let d = max_diff(&ours, &lerobot);
+    let task_effect = max_diff(&other, &lerobot);
+    println!("raw path vs LeRobot tensors: max |d actions| = {d:e}; another task: {task_effect:e}");
+    assert!(
+        d <= 1e-4,
+        "raw path vs LeRobot's tensors: max |d actions| = {d}"
+    );
+    assert!(
+        task_effect > 100.0 * 1e-4,
+        "another task moves the actions by only {task_effect}"
+    );
+
+    // Bad raw inputs: one line naming the input.
+    let rgba = dir.path().join("rgba.png");
+    let mut enc = png::Encoder::new(std::fs::File::create(&rgba).unwrap(), 4, 4);
+    enc.set_color(png::ColorType::Rgba);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&[9u8; 64])
+        .unwrap();
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--image",
+        &format!("{camera}={}", path(&rgba)),
+        "--state",
+        &state_arg,
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, "4 channels");
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--state",
+        &state_arg,
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, &format!("camera `{camera}` is missing"));
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--image",
+        &image_arg,
+        "--state",
+        "1,2",
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, "2 values, the policy expects 6");
+    std::fs::write(policy.join("policy.json"), v1).unwrap();
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--image",
+        &image_arg,
+        "--state",
+        &state_arg,
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, "declares no `preprocess` stage");
+}

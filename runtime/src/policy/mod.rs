@@ -15,6 +15,7 @@ pub use crate::export::{Observation, ObservationError, TensorData};
 
 use crate::backend::{self, BackendError, BackendKind, BackendSpec, PolicyBackend, TIMESTEP, X_T};
 use crate::kernels::{Kernel, PackedMatrix};
+use crate::preprocess::{PreprocessError, Preprocessor};
 use crate::reb::{PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Reb, MAX_ROUTES};
 use graph::{GraphError, LiftedProjection};
 use std::path::{Path, PathBuf};
@@ -413,6 +414,12 @@ impl Policy {
     /// The policy directory.
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The raw-input stage the manifest declares (version 2 `preprocess`): camera frames,
+    /// state and task to this policy's observation tensors.
+    pub fn preprocessor(&self) -> Result<Preprocessor, PreprocessError> {
+        Preprocessor::new(&self.dir, &self.manifest)
     }
 
     /// The backend's name.
