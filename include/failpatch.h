@@ -209,6 +209,11 @@ struct fp_patcher;
 struct fp_policy;
 
 /**
+ * The raw inputs of one policy (opaque; one thread at a time).
+ */
+struct fp_raw_observation;
+
+/**
  * A loaded REB (immutable; thread-safe).
  */
 struct fp_reb;
@@ -650,6 +655,14 @@ enum fp_status fp_controller_push_observation(struct fp_controller *controller,
                                               size_t num_inputs);
 
 /**
+ * Pushes the latest observation from raw inputs (the builder's frames, state and task
+ * through the policy's preprocessing stage; tokenisation allocates). On any error
+ * nothing is pushed and the previous observation stays the one the next inference uses.
+ */
+enum fp_status fp_controller_push_raw_observation(struct fp_controller *controller,
+                                                  struct fp_raw_observation *raw);
+
+/**
  * The next action (`robot_dims` floats into `action_out`); never blocks on inference.
  * `status_out` says whether the action is fresh, held, or not ready (then
  * `action_out` is untouched).
@@ -674,6 +687,66 @@ enum fp_status fp_controller_wait_ready(struct fp_controller *controller, uint64
  */
 enum fp_status fp_controller_stats(const struct fp_controller *controller,
                                    struct fp_controller_stats *out);
+
+/**
+ * A raw-observation builder for the policy in `policy_dir`, whose manifest (version 2)
+ * declares a `preprocess` stage; reads its tokenizer. A policy without one is
+ * `FP_STATUS_INVALID_FORMAT`.
+ */
+enum fp_status fp_raw_observation_new(const char *policy_dir, struct fp_raw_observation **out);
+
+/**
+ * Frees a builder (NULL is a no-op).
+ */
+void fp_raw_observation_free(struct fp_raw_observation *raw);
+
+/**
+ * Sets (copies) the frame of `camera` (a `preprocess.images[].key` of the manifest):
+ * `height * width * channels` bytes, uint8, row-major HWC, RGB (`channels` 3), any size.
+ * An unknown camera is `FP_STATUS_INVALID_ARGUMENT`, a wrong channel count or an empty
+ * frame `FP_STATUS_SHAPE_MISMATCH`; the builder is then unchanged.
+ */
+enum fp_status fp_raw_observation_set_image(struct fp_raw_observation *raw,
+                                            const char *camera,
+                                            const uint8_t *data,
+                                            size_t height,
+                                            size_t width,
+                                            size_t channels);
+
+/**
+ * Forgets the frame of `camera` (an optional camera then reads as absent, as LeRobot
+ * treats a missing one). Unknown or unset cameras are a no-op.
+ */
+enum fp_status fp_raw_observation_clear_image(struct fp_raw_observation *raw, const char *camera);
+
+/**
+ * Sets (copies) the joint state, in robot units; checked against the policy when used.
+ */
+enum fp_status fp_raw_observation_set_state(struct fp_raw_observation *raw,
+                                            const float *state,
+                                            size_t len);
+
+/**
+ * Sets (copies) the task instruction (UTF-8).
+ */
+enum fp_status fp_raw_observation_set_task(struct fp_raw_observation *raw, const char *task);
+
+/**
+ * The prompt the policy would tokenise for the current task and state (pi0.5: the
+ * cleaned task and the state's 256 bins), NUL-terminated into `out` of `capacity`
+ * bytes; `len_out` (may be NULL) gets its length without the NUL. Too small a buffer is
+ * `FP_STATUS_SHAPE_MISMATCH` with `len_out` still set and `out` untouched.
+ */
+enum fp_status fp_raw_observation_prompt(struct fp_raw_observation *raw,
+                                         char *out,
+                                         size_t capacity,
+                                         size_t *len_out);
+
+/**
+ * Checks the raw inputs without running anything: `FP_STATUS_OK` when the policy would
+ * accept them, else the status and message `fp_policy_infer_raw` would give.
+ */
+enum fp_status fp_raw_observation_check(struct fp_raw_observation *raw);
 
 /**
  * Default policy options (tract backend).
@@ -713,6 +786,22 @@ enum fp_status fp_policy_infer(struct fp_policy *policy,
                                size_t actions_len,
                                uint32_t *routes_out,
                                size_t routes_len);
+
+/**
+ * Like `fp_policy_infer` from raw inputs: the builder's frames, state and task go
+ * through the policy's preprocessing stage first (its errors name the input; nothing is
+ * written to the outputs then). `raw` must come from this policy's directory.
+ */
+enum fp_status fp_policy_infer_raw(struct fp_policy *policy,
+                                   struct fp_raw_observation *raw,
+                                   const float *noise,
+                                   size_t noise_len,
+                                   uint64_t seed,
+                                   struct fp_patcher *patcher,
+                                   float *actions_out,
+                                   size_t actions_len,
+                                   uint32_t *routes_out,
+                                   size_t routes_len);
 
 /**
  * Loads a REB (safetensors, contract 1). Thread-safe result; free with `fp_reb_free`.

@@ -142,6 +142,7 @@ fn env() -> &'static Env {
             "reb32.safetensors",
         );
         cli_ok(&env, &["export-test-policy", "--small"], &[], "small");
+        write_raw_inputs(&env);
         std::fs::write(
             env.path("garbage.bin"),
             b"this is not a safetensors file, but it is long enough to have a header",
@@ -149,6 +150,44 @@ fn env() -> &'static Env {
         .unwrap();
         env
     })
+}
+
+/// The raw-input policy (`raw/`, a version-2 manifest with LeRobot's preprocessing) and
+/// one robot's inputs for test_policy: `raw_frame.bin` (HWC bytes), `raw_shape.txt`
+/// ("CAMERA H W"), `raw_state.bin` (f32), `raw_task.txt`, and `raw_cli.safetensors`, the
+/// chunk `failpatch run --image --state --task --seed 11` gives for them.
+fn write_raw_inputs(env: &Env) {
+    let case = failpatch_testkit::lerobot_fixture::write_raw_test_policy(&env.path("raw"), 0)
+        .expect("raw test policy");
+    std::fs::write(env.path("raw_frame.bin"), &case.frame).unwrap();
+    std::fs::write(
+        env.path("raw_shape.txt"),
+        format!("{} {} {}", case.camera, case.height, case.width),
+    )
+    .unwrap();
+    let state: Vec<u8> = case.state.iter().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(env.path("raw_state.bin"), state).unwrap();
+    std::fs::write(env.path("raw_task.txt"), &case.task).unwrap();
+    let png_path = env.path("raw_frame.png");
+    let file = std::fs::File::create(&png_path).unwrap();
+    let mut enc = png::Encoder::new(file, case.width as u32, case.height as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&case.frame)
+        .unwrap();
+    let image = format!("{}={}", case.camera, png_path.display());
+    let state: Vec<String> = case.state.iter().map(|v| v.to_string()).collect();
+    let (policy, state) = (env.path("raw").display().to_string(), state.join(","));
+    cli_ok(
+        env,
+        &[
+            "run", "--policy", &policy, "--image", &image, "--state", &state,
+        ],
+        &["--task", &case.task, "--seed", "11"],
+        "raw_cli.safetensors",
+    );
 }
 
 /// Runs `failpatch ARGS... EXTRA... --out data/OUT`.

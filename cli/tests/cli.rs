@@ -466,81 +466,37 @@ fn bench_shm_roundtrip_writes_json_with_both_transports() {
 /// (runtime/tests/data/lerobot_pi05, written by tests/reference/lerobot_preprocess.py).
 #[test]
 fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
-    use failpatch_testkit::{write_test_policy, TestPolicyOptions};
-    use safetensors::{tensor::TensorView, Dtype, SafeTensors};
-    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/data/lerobot_pi05");
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(data.join("lerobot.json")).unwrap()).unwrap();
+    use failpatch_testkit::lerobot_fixture::write_raw_test_policy;
+    use safetensors::tensor::TensorView;
     let dir = tempfile::tempdir().unwrap();
     let policy = dir.path().join("policy");
-    let mut pre = meta["preprocess"].clone();
-    let base = pre["images"][0].clone();
-    let camera = base["key"].as_str().unwrap().to_string();
-    pre["images"] = serde_json::json!([base]);
-    let options = TestPolicyOptions {
-        image: base["height"].as_u64().unwrap() as usize,
-        patch: 8,
-        lang: pre["tokenizer"]["max_length"].as_u64().unwrap() as usize,
-        vocab: 400,
-        ..TestPolicyOptions::small()
-    };
-    write_test_policy(&policy, &options).unwrap();
-    std::fs::copy(data.join("tokenizer.json"), policy.join("tokenizer.json")).unwrap();
-    let v1 = std::fs::read_to_string(policy.join("policy.json")).unwrap();
-    let mut manifest: serde_json::Value = serde_json::from_str(&v1).unwrap();
-    manifest["version"] = serde_json::json!(2);
-    manifest["preprocess"] = pre;
-    manifest["norm"] = meta["norm"].clone();
-    std::fs::write(policy.join("policy.json"), manifest.to_string()).unwrap();
-
-    let bytes = std::fs::read(data.join("lerobot.safetensors")).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let frame = st.tensor(&format!("case0.frame.{camera}")).unwrap();
-    let (h, w) = (frame.shape()[0] as u32, frame.shape()[1] as u32);
+    let v1_dir = dir.path().join("v1");
+    failpatch_testkit::write_test_policy(&v1_dir, &failpatch_testkit::TestPolicyOptions::small())
+        .unwrap();
+    let case = write_raw_test_policy(&policy, 0).unwrap();
+    let camera = case.camera.clone();
     let png_path = dir.path().join("front.png");
-    let mut enc = png::Encoder::new(std::fs::File::create(&png_path).unwrap(), w, h);
+    let mut enc = png::Encoder::new(
+        std::fs::File::create(&png_path).unwrap(),
+        case.width as u32,
+        case.height as u32,
+    );
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     enc.write_header()
         .unwrap()
-        .write_image_data(frame.data())
+        .write_image_data(&case.frame)
         .unwrap();
-    let state: Vec<String> = st
-        .tensor("case0.state")
-        .unwrap()
-        .data()
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap()).to_string())
-        .collect();
-    let task = meta["cases"][0]["task"].as_str().unwrap();
-
-    // LeRobot's tensors under this policy's input names.
+    let state: Vec<String> = case.state.iter().map(|v| v.to_string()).collect();
+    let task = case.task.as_str();
     let obs_path = dir.path().join("obs.safetensors");
-    let pick = |name: &str| st.tensor(name).unwrap();
-    let (img, mask) = (
-        pick(&format!("case0.image.{camera}")),
-        pick(&format!("case0.mask.{camera}")),
-    );
-    let (tok, lmask) = (pick("case0.tokens"), pick("case0.lang_mask"));
-    let tensors = [
+    let views = case.lerobot.iter().map(|(name, dtype, shape, data)| {
         (
-            "image_0",
-            TensorView::new(Dtype::F32, img.shape().to_vec(), img.data()).unwrap(),
-        ),
-        (
-            "image_0_mask",
-            TensorView::new(Dtype::BOOL, mask.shape().to_vec(), mask.data()).unwrap(),
-        ),
-        (
-            "lang_tokens",
-            TensorView::new(Dtype::I64, tok.shape().to_vec(), tok.data()).unwrap(),
-        ),
-        (
-            "lang_mask",
-            TensorView::new(Dtype::BOOL, lmask.shape().to_vec(), lmask.data()).unwrap(),
-        ),
-    ];
-    safetensors::serialize_to_file(tensors, None, &obs_path).unwrap();
+            name.as_str(),
+            TensorView::new(*dtype, shape.clone(), data).unwrap(),
+        )
+    });
+    safetensors::serialize_to_file(views, None, &obs_path).unwrap();
 
     let image_arg = format!("{camera}={}", path(&png_path));
     let state_arg = state.join(",");
@@ -653,11 +609,10 @@ fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
         path(&raw_out),
     ]);
     assert_fails_with(&o, "2 values, the policy expects 6");
-    std::fs::write(policy.join("policy.json"), v1).unwrap();
     let o = failpatch(&[
         "run",
         "--policy",
-        path(&policy),
+        path(&v1_dir),
         "--image",
         &image_arg,
         "--state",

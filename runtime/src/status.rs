@@ -112,6 +112,22 @@ pub(crate) fn policy_status(e: &PolicyError) -> fp_status {
     }
 }
 
+pub(crate) fn preprocess_status(e: &crate::preprocess::PreprocessError) -> fp_status {
+    use crate::preprocess::PreprocessError as E;
+    match e {
+        E::NotDeclared | E::Tokenizer { .. } => fp_status::FP_STATUS_INVALID_FORMAT,
+        E::BadFrame { .. } | E::BadState { .. } | E::Buffer { .. } => {
+            fp_status::FP_STATUS_SHAPE_MISMATCH
+        }
+        E::NonFiniteState { .. } => fp_status::FP_STATUS_NON_FINITE,
+        E::MissingCamera { .. }
+        | E::UnknownCamera { .. }
+        | E::EmptyTask
+        | E::PromptTooLong { .. }
+        | E::Tokenize { .. } => fp_status::FP_STATUS_INVALID_ARGUMENT,
+    }
+}
+
 pub(crate) fn rt_status(e: &RtError) -> fp_status {
     match e {
         RtError::NotPermitted { .. } => fp_status::FP_STATUS_PERMISSION,

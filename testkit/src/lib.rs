@@ -5,6 +5,7 @@
 //! the library's own ([`failpatch::onnx_proto`]), which the REB's ONNX export uses too.
 
 pub mod analytic;
+pub mod lerobot_fixture;
 pub mod test_policy;
 
 pub use test_policy::{write_test_policy, TestPolicyError, TestPolicyOptions, TestPolicyVariant};

@@ -614,6 +614,156 @@ void test_controller_auto_rt(const std::string &dir, const std::string &reb_path
   fp_controller_free(c);
 }
 
+// Raw inputs (a version-2 policy with LeRobot's pi0.5 preprocessing, written by
+// tests/c_abi.rs): the builder's frame, state and task give exactly the chunk
+// `failpatch run --image --state --task` gives; bad inputs are refused by status with
+// nothing written; the controller takes raw pushes and keeps the last good one.
+std::vector<unsigned char> read_file(const std::string &path) {
+  std::vector<unsigned char> bytes;
+  if (FILE *f = std::fopen(path.c_str(), "rb")) {
+    unsigned char buf[4096];
+    size_t n;
+    while ((n = std::fread(buf, 1, sizeof buf, f)) > 0) bytes.insert(bytes.end(), buf, buf + n);
+    std::fclose(f);
+  }
+  return bytes;
+}
+
+void test_raw(const std::string &workdir, const std::string &small_dir) {
+  const std::string dir = workdir + "/raw";
+  const std::vector<unsigned char> frame = read_file(workdir + "/raw_frame.bin");
+  const std::vector<unsigned char> state_bytes = read_file(workdir + "/raw_state.bin");
+  const std::vector<unsigned char> task_bytes = read_file(workdir + "/raw_task.txt");
+  const std::vector<unsigned char> shape_bytes = read_file(workdir + "/raw_shape.txt");
+  char camera[128] = {0};
+  size_t h = 0, w = 0;
+  const std::string shape_text(shape_bytes.begin(), shape_bytes.end());
+  CHECK(std::sscanf(shape_text.c_str(), "%127s %zu %zu", camera, &h, &w) == 3,
+        "raw_shape.txt: %s", shape_text.c_str());
+  CHECK(frame.size() == h * w * 3 && !frame.empty(), "raw_frame.bin holds %zu bytes", frame.size());
+  std::vector<float> state(state_bytes.size() / sizeof(float));
+  if (!state.empty()) std::memcpy(state.data(), state_bytes.data(), state.size() * sizeof(float));
+  const std::string task(task_bytes.begin(), task_bytes.end());
+  if (frame.size() != h * w * 3 || frame.empty()) return;
+
+  std::vector<float> want(H * R, 0.0f);
+  st_file f;
+  const std::string cli_out = workdir + "/raw_cli.safetensors";
+  const bool opened = st_open(cli_out.c_str(), &f) == 0;
+  CHECK(opened, "open %s", cli_out.c_str());
+  if (opened) {
+    CHECK(st_get_f32(&f, "actions", want.data(), H * R) == 0, "read actions of %s", cli_out.c_str());
+    st_close(&f);
+  }
+
+  fp_raw_observation *const sentinel = reinterpret_cast<fp_raw_observation *>(uintptr_t{0xBEEF});
+  fp_raw_observation *raw = sentinel;
+  CHECK_STATUS(fp_raw_observation_new(small_dir.c_str(), &raw), FP_STATUS_INVALID_FORMAT);
+  CHECK(std::strstr(fp_last_error(), "preprocess") != nullptr, "message %s", fp_last_error());
+  CHECK(raw == sentinel, "out written for a policy without preprocessing");
+  CHECK_STATUS(fp_raw_observation_new(nullptr, &raw), FP_STATUS_NULL_POINTER);
+  raw = nullptr;
+  CHECK_STATUS(fp_raw_observation_new(dir.c_str(), &raw), FP_STATUS_OK);
+  fp_policy *p = nullptr;
+  CHECK_STATUS(fp_policy_load(dir.c_str(), nullptr, &p), FP_STATUS_OK);
+  if (raw == nullptr || p == nullptr) return;
+
+  Infer out;
+  auto infer_raw = [&](Infer &o) {
+    return fp_policy_infer_raw(p, raw, nullptr, 0, 11, nullptr, o.actions.data(), o.actions.size(),
+                               o.routes.data(), o.routes.size());
+  };
+  // Nothing set yet: the task is empty; then the camera is missing.
+  CHECK_STATUS(infer_raw(out), FP_STATUS_INVALID_ARGUMENT);
+  CHECK_STATUS(fp_raw_observation_set_state(raw, state.data(), state.size()), FP_STATUS_OK);
+  CHECK_STATUS(fp_raw_observation_set_task(raw, task.c_str()), FP_STATUS_OK);
+  CHECK_STATUS(infer_raw(out), FP_STATUS_INVALID_ARGUMENT);
+  CHECK(std::strstr(fp_last_error(), camera) != nullptr, "message %s", fp_last_error());
+  CHECK(all_sentinel(out.actions), "actions written on a refused raw observation");
+  CHECK_STATUS(fp_raw_observation_set_image(raw, camera, frame.data(), h, w, 3), FP_STATUS_OK);
+  CHECK_STATUS(fp_raw_observation_check(raw), FP_STATUS_OK);
+  char prompt[512];
+  size_t prompt_len = 0;
+  CHECK_STATUS(fp_raw_observation_prompt(raw, prompt, sizeof prompt, &prompt_len), FP_STATUS_OK);
+  CHECK(std::strncmp(prompt, "Task: ", 6) == 0 && std::strstr(prompt, "State: ") != nullptr &&
+            std::strlen(prompt) == prompt_len,
+        "prompt %s", prompt);
+  CHECK_STATUS(fp_raw_observation_prompt(raw, prompt, 4, &prompt_len), FP_STATUS_SHAPE_MISMATCH);
+  CHECK_STATUS(infer_raw(out), FP_STATUS_OK);
+  // The same code on both sides; 1e-5 leaves room for the kernels valgrind's CPU picks
+  // (AVX2 instead of AVX-512), where another task or frame moves actions by > 1e-2.
+  CHECK(max_diff(out.actions, want) <= 1e-5,
+        "fp_policy_infer_raw vs `failpatch run --image --state --task`: %g",
+        max_diff(out.actions, want));
+
+  // Bad inputs: refused by status, the builder keeps its last good values.
+  CHECK_STATUS(fp_raw_observation_set_image(raw, "observation.images.top", frame.data(), h, w, 3),
+               FP_STATUS_INVALID_ARGUMENT);
+  CHECK(std::strstr(fp_last_error(), "observation.images.top") != nullptr, "message %s",
+        fp_last_error());
+  CHECK_STATUS(fp_raw_observation_set_image(raw, camera, frame.data(), h, w / 3, 4),
+               FP_STATUS_SHAPE_MISMATCH);
+  CHECK_STATUS(fp_raw_observation_set_image(raw, camera, nullptr, h, w, 3), FP_STATUS_NULL_POINTER);
+  Infer again;
+  CHECK_STATUS(infer_raw(again), FP_STATUS_OK);
+  CHECK(again.actions == out.actions, "a refused frame changed the builder");
+  std::vector<float> short_state(state.begin(), state.end() - 1);
+  CHECK_STATUS(fp_raw_observation_set_state(raw, short_state.data(), short_state.size()), FP_STATUS_OK);
+  Infer bad;
+  CHECK_STATUS(infer_raw(bad), FP_STATUS_SHAPE_MISMATCH);
+  CHECK(std::strstr(fp_last_error(), "observation.state") != nullptr, "message %s", fp_last_error());
+  CHECK(all_sentinel(bad.actions), "actions written for a short state");
+  std::vector<float> nan_state = state;
+  nan_state[1] = std::nanf("");
+  CHECK_STATUS(fp_raw_observation_set_state(raw, nan_state.data(), nan_state.size()), FP_STATUS_OK);
+  CHECK_STATUS(infer_raw(bad), FP_STATUS_NON_FINITE);
+  CHECK_STATUS(fp_raw_observation_set_state(raw, state.data(), state.size()), FP_STATUS_OK);
+  CHECK_STATUS(fp_raw_observation_set_task(raw, " \n "), FP_STATUS_OK);
+  CHECK_STATUS(infer_raw(bad), FP_STATUS_INVALID_ARGUMENT);
+  CHECK(std::strstr(fp_last_error(), "task") != nullptr, "message %s", fp_last_error());
+  std::string long_task;
+  for (int i = 0; i < 40; i++) long_task += "pick up the red cube ";
+  CHECK_STATUS(fp_raw_observation_set_task(raw, long_task.c_str()), FP_STATUS_OK);
+  CHECK_STATUS(infer_raw(bad), FP_STATUS_INVALID_ARGUMENT);
+  CHECK(std::strstr(fp_last_error(), "tokens") != nullptr, "message %s", fp_last_error());
+  CHECK(all_sentinel(bad.actions), "actions written for a too long prompt");
+  CHECK_STATUS(fp_raw_observation_set_task(raw, task.c_str()), FP_STATUS_OK);
+
+  // A builder of another policy is refused.
+  fp_policy *small = nullptr;
+  CHECK_STATUS(fp_policy_load(small_dir.c_str(), nullptr, &small), FP_STATUS_OK);
+  CHECK_STATUS(fp_policy_infer_raw(small, raw, nullptr, 0, 11, nullptr, bad.actions.data(),
+                                   bad.actions.size(), nullptr, 0),
+               FP_STATUS_INVALID_ARGUMENT);
+  fp_policy_free(small);
+
+  // The controller: raw pushes; a refused one keeps the previous observation.
+  fp_controller *c = nullptr;
+  CHECK_STATUS(fp_controller_new(dir.c_str(), nullptr, nullptr, &c), FP_STATUS_OK);
+  if (c != nullptr) {
+    CHECK_STATUS(fp_controller_push_raw_observation(c, raw), FP_STATUS_OK);
+    CHECK_STATUS(fp_controller_wait_ready(c, 60'000'000'000ull), FP_STATUS_OK);
+    std::vector<float> action(R, kSentinel);
+    fp_tick_status ts;
+    CHECK_STATUS(fp_controller_tick(c, action.data(), R, &ts), FP_STATUS_OK);
+    CHECK(ts == FP_TICK_OK, "tick status %d after wait_ready", int(ts));
+    CHECK(!all_sentinel(action), "no action from a raw observation");
+    CHECK_STATUS(fp_raw_observation_set_task(raw, ""), FP_STATUS_OK);
+    CHECK_STATUS(fp_controller_push_raw_observation(c, raw), FP_STATUS_INVALID_ARGUMENT);
+    CHECK_STATUS(fp_controller_push_raw_observation(c, nullptr), FP_STATUS_NULL_POINTER);
+    struct fp_controller_stats st{};
+    st.struct_size = sizeof st;
+    CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
+    CHECK(st.errors == 0, "controller errors %llu", (unsigned long long)st.errors);
+    fp_controller_free(c);
+  }
+  fp_policy_free(p);
+  fp_raw_observation_free(raw);
+  fp_raw_observation_free(nullptr);
+  std::printf("test_policy: raw inputs (%zux%zu frame, %zu joints): C == failpatch run --image\n", h,
+              w, state.size());
+}
+
 }  // namespace
 
 int main(int argc, char **argv) {
@@ -627,6 +777,7 @@ int main(int argc, char **argv) {
   test_infer(dir, reb, wrong, workdir, cli);
   test_controller(dir, reb, wrong);
   test_controller_auto_rt(dir, reb);
+  test_raw(workdir, dir);
   std::printf("test_policy: %d checks, %d failures\n", checks, failures);
   return failures == 0 ? 0 : 1;
 }

@@ -1,5 +1,6 @@
 //! Controllers: `fp_controller_*`.
 
+use super::observation::fp_raw_observation;
 use super::policy::{load_policy, read_inputs};
 use super::reb::patcher_options;
 use super::{
@@ -237,6 +238,27 @@ pub unsafe extern "C" fn fp_controller_push_observation(
         let c = unsafe { need_mut(controller, "controller") }?;
         c.controller
             .try_push_observation(|obs| unsafe { read_inputs(inputs, num_inputs, obs) })
+            .map_err(|e| match e {
+                PushError::Fill(status) => status,
+                PushError::Observation(e) => fail(fp_status::FP_STATUS_SHAPE_MISMATCH, e),
+            })
+    })
+}
+
+/// Pushes the latest observation from raw inputs (the builder's frames, state and task
+/// through the policy's preprocessing stage; tokenisation allocates). On any error
+/// nothing is pushed and the previous observation stays the one the next inference uses.
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_push_raw_observation(
+    controller: *mut fp_controller,
+    raw: *mut fp_raw_observation,
+) -> fp_status {
+    checked(|| {
+        let c = unsafe { need_mut(controller, "controller") }?;
+        let r = unsafe { need_mut(raw, "raw") }?;
+        super::observation::fits(r, c.controller.observation_template())?;
+        c.controller
+            .try_push_observation(|obs| r.fill(obs))
             .map_err(|e| match e {
                 PushError::Fill(status) => status,
                 PushError::Observation(e) => fail(fp_status::FP_STATUS_SHAPE_MISMATCH, e),

@@ -19,12 +19,14 @@
 #![allow(clippy::missing_safety_doc)]
 
 mod controller;
+mod observation;
 mod policy;
 mod reb;
 mod shm;
 
 pub use crate::status::fp_status;
 pub use controller::*;
+pub use observation::*;
 pub use policy::*;
 pub use reb::*;
 pub use shm::*;

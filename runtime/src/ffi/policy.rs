@@ -1,5 +1,6 @@
 //! Policies: `fp_policy_*`, and the input tensors the controller shares.
 
+use super::observation::fp_raw_observation;
 use super::{
     c_str, checked, fail, fp_patcher, fp_status, free_handle, give, need, need_mut, read_sized,
     versioned,
@@ -316,7 +317,56 @@ pub unsafe extern "C" fn fp_policy_infer(
 ) -> fp_status {
     checked(|| {
         let p = unsafe { need_mut(policy, "policy") }?;
-        if actions_out.is_null() {
+        let out = ChunkOut::check(p, actions_out, actions_len, routes_out, routes_len)?;
+        let mut observation = Observation::zeros(&p.policy.manifest().observation);
+        unsafe { read_inputs(inputs, num_inputs, &mut observation) }?;
+        unsafe { run_chunk(p, &observation, noise, noise_len, seed, patcher, out) }
+    })
+}
+
+/// Like `fp_policy_infer` from raw inputs: the builder's frames, state and task go
+/// through the policy's preprocessing stage first (its errors name the input; nothing is
+/// written to the outputs then). `raw` must come from this policy's directory.
+#[no_mangle]
+pub unsafe extern "C" fn fp_policy_infer_raw(
+    policy: *mut fp_policy,
+    raw: *mut fp_raw_observation,
+    noise: *const f32,
+    noise_len: usize,
+    seed: u64,
+    patcher: *mut fp_patcher,
+    actions_out: *mut f32,
+    actions_len: usize,
+    routes_out: *mut u32,
+    routes_len: usize,
+) -> fp_status {
+    checked(|| {
+        let p = unsafe { need_mut(policy, "policy") }?;
+        let r = unsafe { need_mut(raw, "raw") }?;
+        let out = ChunkOut::check(p, actions_out, actions_len, routes_out, routes_len)?;
+        super::observation::fits(r, &Observation::zeros(&p.policy.manifest().observation))?;
+        r.fill_scratch()?;
+        unsafe { run_chunk(p, &r.scratch, noise, noise_len, seed, patcher, out) }
+    })
+}
+
+/// A caller's chunk outputs, checked against the policy's dimensions.
+struct ChunkOut {
+    actions: *mut f32,
+    actions_len: usize,
+    routes: *mut u32,
+    routes_len: usize,
+}
+
+impl ChunkOut {
+    fn check(
+        p: &fp_policy,
+        actions: *mut f32,
+        actions_len: usize,
+        routes: *mut u32,
+        routes_len: usize,
+    ) -> Result<Self, fp_status> {
+        if actions.is_null() {
             return Err(fail(
                 fp_status::FP_STATUS_NULL_POINTER,
                 "`actions_out` is NULL",
@@ -330,30 +380,46 @@ pub unsafe extern "C" fn fp_policy_infer(
                 format!("actions_len is {actions_len}, expected H * robot_dims = {want_actions}"),
             ));
         }
-        if !routes_out.is_null() && routes_len != steps {
+        if !routes.is_null() && routes_len != steps {
             return Err(fail(
                 fp_status::FP_STATUS_SHAPE_MISMATCH,
                 format!("routes_len is {routes_len}, expected N = {steps}"),
             ));
         }
-        let mut observation = Observation::zeros(&m.observation);
-        unsafe { read_inputs(inputs, num_inputs, &mut observation) }?;
-        let noise = if noise.is_null() {
-            Noise::Seed(seed)
-        } else {
-            Noise::Given(unsafe { std::slice::from_raw_parts(noise, noise_len) })
-        };
-        let patcher = unsafe { patcher.as_mut() }.map(|p| &mut p.patcher);
-        let chunk = p
-            .policy
-            .infer(&observation, noise, patcher)
-            .map_err(|e| fail(policy_status(&e), e))?;
-        unsafe { std::slice::from_raw_parts_mut(actions_out, actions_len) }
-            .copy_from_slice(&chunk.actions);
-        if !routes_out.is_null() {
-            unsafe { std::slice::from_raw_parts_mut(routes_out, routes_len) }
-                .copy_from_slice(&chunk.routes);
-        }
-        Ok(())
-    })
+        Ok(Self {
+            actions,
+            actions_len,
+            routes,
+            routes_len,
+        })
+    }
+}
+
+/// Runs one chunk on `observation` and writes the checked outputs (only on success).
+unsafe fn run_chunk(
+    p: &mut fp_policy,
+    observation: &Observation,
+    noise: *const f32,
+    noise_len: usize,
+    seed: u64,
+    patcher: *mut fp_patcher,
+    out: ChunkOut,
+) -> Result<(), fp_status> {
+    let noise = if noise.is_null() {
+        Noise::Seed(seed)
+    } else {
+        Noise::Given(unsafe { std::slice::from_raw_parts(noise, noise_len) })
+    };
+    let patcher = unsafe { patcher.as_mut() }.map(|p| &mut p.patcher);
+    let chunk = p
+        .policy
+        .infer(observation, noise, patcher)
+        .map_err(|e| fail(policy_status(&e), e))?;
+    unsafe { std::slice::from_raw_parts_mut(out.actions, out.actions_len) }
+        .copy_from_slice(&chunk.actions);
+    if !out.routes.is_null() {
+        unsafe { std::slice::from_raw_parts_mut(out.routes, out.routes_len) }
+            .copy_from_slice(&chunk.routes);
+    }
+    Ok(())
 }

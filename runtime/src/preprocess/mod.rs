@@ -81,6 +81,14 @@ pub enum PreprocessError {
         /// What is wrong.
         reason: String,
     },
+    /// A state value is NaN or infinite.
+    #[error("state: `{key}`[{index}] is not finite")]
+    NonFiniteState {
+        /// The state's name.
+        key: String,
+        /// The first bad index.
+        index: usize,
+    },
     /// The task string is empty after cleaning.
     #[error("task: the instruction is empty")]
     EmptyTask,
@@ -182,9 +190,10 @@ impl Preprocessor {
                     ),
                 });
             }
-            if let Some(j) = state.iter().position(|x| !x.is_finite()) {
-                return Err(PreprocessError::BadState {
-                    reason: format!("`{}`[{j}] is not finite", spec.key),
+            if let Some(index) = state.iter().position(|x| !x.is_finite()) {
+                return Err(PreprocessError::NonFiniteState {
+                    key: spec.key.clone(),
+                    index,
                 });
             }
             prompt::normalize_state(spec, state, &mut self.state);
