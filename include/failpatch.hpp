@@ -489,6 +489,79 @@ class Reb {
 };
 
 // ---------------------------------------------------------------------------------------
+// fp::RawObservation: camera frames, joint state and task for a version-2 policy
+
+class RawObservation {
+ public:
+  RawObservation() noexcept = default;
+  explicit RawObservation(fp_raw_observation *raw) noexcept : h_(raw) {}
+
+  /// A builder for the policy in `policy_dir` (its manifest declares `preprocess`).
+  static Status create(nothrow_t, const char *policy_dir, RawObservation &out) noexcept {
+    fp_raw_observation *raw = nullptr;
+    const Status st(::fp_raw_observation_new(policy_dir, &raw));
+    if (st) out.h_.reset(raw);
+    return st;
+  }
+  /// Copies an HWC uint8 RGB frame of any size for `camera`.
+  Status set_image(nothrow_t, const char *camera, Span<const uint8_t> hwc, size_t height,
+                   size_t width, size_t channels = 3) noexcept {
+    if (hwc.size() != height * width * channels)
+      return Status(FP_STATUS_SHAPE_MISMATCH, "the frame holds height * width * channels bytes");
+    return Status(::fp_raw_observation_set_image(get(), camera, hwc.data(), height, width, channels));
+  }
+  Status clear_image(nothrow_t, const char *camera) noexcept {
+    return Status(::fp_raw_observation_clear_image(get(), camera));
+  }
+  Status set_state(nothrow_t, Span<const float> state) noexcept {
+    return Status(::fp_raw_observation_set_state(get(), detail::or_null(state), state.size()));
+  }
+  Status set_task(nothrow_t, const char *task) noexcept {
+    return Status(::fp_raw_observation_set_task(get(), task));
+  }
+  /// OK when the policy would accept the current inputs.
+  Status check(nothrow_t) noexcept { return Status(::fp_raw_observation_check(get())); }
+
+#if FAILPATCH_HPP_EXCEPTIONS
+  static RawObservation create(const char *policy_dir) {
+    RawObservation r;
+    detail::throw_if(create(nothrow, policy_dir, r));
+    return r;
+  }
+  static RawObservation create(const std::string &policy_dir) { return create(policy_dir.c_str()); }
+  RawObservation &set_image(const char *camera, Span<const uint8_t> hwc, size_t height,
+                            size_t width, size_t channels = 3) {
+    detail::throw_if(set_image(nothrow, camera, hwc, height, width, channels));
+    return *this;
+  }
+  RawObservation &set_state(Span<const float> state) {
+    detail::throw_if(set_state(nothrow, state));
+    return *this;
+  }
+  RawObservation &set_task(const char *task) {
+    detail::throw_if(set_task(nothrow, task));
+    return *this;
+  }
+  RawObservation &set_task(const std::string &task) { return set_task(task.c_str()); }
+  /// The prompt the policy would tokenise (pi0.5: task and state bins).
+  std::string prompt() {
+    size_t len = 0;
+    (void)::fp_raw_observation_prompt(get(), nullptr, 0, &len);
+    std::string text(len + 1, '\0');
+    detail::throw_if(Status(::fp_raw_observation_prompt(get(), &text[0], text.size(), &len)));
+    text.resize(len);
+    return text;
+  }
+#endif
+
+  fp_raw_observation *get() const noexcept { return h_.get(); }
+  explicit operator bool() const noexcept { return get() != nullptr; }
+
+ private:
+  detail::Handle<fp_raw_observation, ::fp_raw_observation_free> h_;
+};
+
+// ---------------------------------------------------------------------------------------
 // fp::Patcher: patches hidden states with a REB (one thread at a time)
 
 class Patcher {
@@ -575,6 +648,16 @@ class Policy {
                                     detail::or_null(routes_out), routes_out.size()));
   }
 
+  /// One chunk from raw inputs (the builder's frames, state and task).
+  Status infer_raw(nothrow_t, RawObservation &raw, Span<const float> noise, uint64_t seed,
+                   Patcher *patcher, Span<float> actions_out,
+                   Span<uint32_t> routes_out = {}) noexcept {
+    return Status(::fp_policy_infer_raw(get(), raw.get(), detail::or_null(noise), noise.size(),
+                                        seed, patcher ? patcher->get() : nullptr,
+                                        actions_out.data(), actions_out.size(),
+                                        detail::or_null(routes_out), routes_out.size()));
+  }
+
 #if FAILPATCH_HPP_EXCEPTIONS
   static Policy load(const char *dir, const PolicyOptions &options = PolicyOptions()) {
     Policy p;
@@ -592,6 +675,10 @@ class Policy {
   void infer(Span<const Tensor> inputs, Span<const float> noise, uint64_t seed, Patcher *patcher,
              Span<float> actions_out, Span<uint32_t> routes_out = {}) {
     detail::throw_if(infer(nothrow, inputs, noise, seed, patcher, actions_out, routes_out));
+  }
+  void infer_raw(RawObservation &raw, Span<const float> noise, uint64_t seed, Patcher *patcher,
+                 Span<float> actions_out, Span<uint32_t> routes_out = {}) {
+    detail::throw_if(infer_raw(nothrow, raw, noise, seed, patcher, actions_out, routes_out));
   }
 #endif
 
@@ -625,6 +712,10 @@ class Controller {
   Status push_observation(nothrow_t, Span<const Tensor> inputs) noexcept {
     return Status(::fp_controller_push_observation(get(), inputs.data(), inputs.size()));
   }
+  /// The latest observation from raw inputs (preprocessed here; tokenising allocates).
+  Status push_raw_observation(nothrow_t, RawObservation &raw) noexcept {
+    return Status(::fp_controller_push_raw_observation(get(), raw.get()));
+  }
   /// The next action (robot_dims floats); never blocks on inference. `status`: fresh,
   /// held, or not ready (then `action_out` is untouched).
   Status tick(nothrow_t, Span<float> action_out, fp_tick_status &status) noexcept {
@@ -656,6 +747,9 @@ class Controller {
   }
   void push_observation(Span<const Tensor> inputs) {
     detail::throw_if(push_observation(nothrow, inputs));
+  }
+  void push_raw_observation(RawObservation &raw) {
+    detail::throw_if(push_raw_observation(nothrow, raw));
   }
   fp_tick_status tick(Span<float> action_out) {
     fp_tick_status status = FP_TICK_NOT_READY;

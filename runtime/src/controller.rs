@@ -467,6 +467,17 @@ impl Controller {
         Ok(())
     }
 
+    /// Pushes raw inputs (camera frames, state, task) through `pre`, the policy's
+    /// preprocessing stage ([`crate::policy::Policy::preprocessor`]); tokenising
+    /// allocates. On error nothing is pushed, as in [`Controller::try_push_observation`].
+    pub fn push_raw_observation(
+        &mut self,
+        pre: &mut crate::preprocess::Preprocessor,
+        raw: &crate::preprocess::RawObservation<'_>,
+    ) -> Result<(), PushError<crate::preprocess::PreprocessError>> {
+        self.try_push_observation(|o| pre.fill(raw, o))
+    }
+
     /// How `observation` departs from the manifest's template, if it does.
     fn mismatch(&self, observation: &Observation) -> Option<String> {
         let (got, want) = (&observation.tensors, &self.template.tensors);

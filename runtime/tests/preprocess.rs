@@ -317,3 +317,42 @@ fn manifest_v2_checks_its_preprocess_section() {
     let e = Preprocessor::new(&data_dir(), &m).unwrap_err();
     assert!(matches!(e, PreprocessError::NotDeclared), "{e}");
 }
+
+/// The Rust controller takes raw inputs through the policy's preprocessing stage; a
+/// refused push (empty task) requests nothing and keeps the previous observation.
+#[test]
+fn controller_takes_raw_observations() {
+    use failpatch::backend::BackendKind;
+    use failpatch::controller::{Controller, ControllerOptions, TickStatus};
+    use failpatch::policy::Policy;
+    let dir = tempfile::tempdir().unwrap();
+    let case = failpatch_testkit::lerobot_fixture::write_raw_test_policy(dir.path(), 0).unwrap();
+    let policy = Policy::load(dir.path(), BackendKind::Tract).unwrap();
+    let mut pre = policy.preprocessor().unwrap();
+    let dims = policy.manifest().robot_action_dims.len();
+    let mut c = Controller::new(policy, None, ControllerOptions::default()).unwrap();
+    let frames = [Frame {
+        camera: &case.camera,
+        height: case.height,
+        width: case.width,
+        channels: 3,
+        data: &case.frame,
+    }];
+    let raw = RawObservation {
+        frames: &frames,
+        state: Some(&case.state),
+        task: &case.task,
+    };
+    c.push_raw_observation(&mut pre, &raw).unwrap();
+    assert!(c.wait_ready(std::time::Duration::from_secs(60)));
+    let mut action = vec![f32::NAN; dims];
+    assert_eq!(c.tick(&mut action), TickStatus::Ok);
+    assert!(action.iter().all(|a| a.is_finite()));
+    let empty = RawObservation { task: " ", ..raw };
+    let e = c.push_raw_observation(&mut pre, &empty).unwrap_err();
+    assert!(matches!(
+        e,
+        failpatch::controller::PushError::Fill(PreprocessError::EmptyTask)
+    ));
+    assert_eq!(c.stats().errors, 0);
+}

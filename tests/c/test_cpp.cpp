@@ -653,6 +653,66 @@ void test_controller_and_shm(const std::string &dir, const std::string &reb_path
   CHECK_CODE(c.stats(fp::nothrow, st), FP_STATUS_NULL_POINTER);
 }
 
+// fp::RawObservation on the raw-input policy tests/c_abi.rs writes to WORKDIR/raw: the
+// wrapper's infer_raw equals fp_policy_infer_raw bit for bit, and a controller takes it.
+void test_raw(const std::string &workdir) {
+  const std::string dir = workdir + "/raw";
+  std::vector<uint8_t> frame;
+  std::vector<float> state;
+  std::string task, shape;
+  auto slurp = [](const std::string &path) {
+    std::string text;
+    if (FILE *f = std::fopen(path.c_str(), "rb")) {
+      char buf[4096];
+      size_t n;
+      while ((n = std::fread(buf, 1, sizeof buf, f)) > 0) text.append(buf, n);
+      std::fclose(f);
+    }
+    return text;
+  };
+  const std::string fb = slurp(workdir + "/raw_frame.bin"), sb = slurp(workdir + "/raw_state.bin");
+  frame.assign(fb.begin(), fb.end());
+  state.resize(sb.size() / sizeof(float));
+  if (!state.empty()) std::memcpy(state.data(), sb.data(), state.size() * sizeof(float));
+  task = slurp(workdir + "/raw_task.txt");
+  shape = slurp(workdir + "/raw_shape.txt");
+  char camera[128] = {0};
+  size_t h = 0, w = 0;
+  CHECK(std::sscanf(shape.c_str(), "%127s %zu %zu", camera, &h, &w) == 3 && frame.size() == h * w * 3,
+        "raw inputs in %s", workdir.c_str());
+  if (frame.size() != h * w * 3 || frame.empty()) return;
+
+  fp::RawObservation raw;
+  CHECK_OK(fp::RawObservation::create(fp::nothrow, dir.c_str(), raw));
+  fp::Policy policy;
+  CHECK_OK(fp::Policy::load(fp::nothrow, dir.c_str(), policy));
+  if (!raw || !policy) return;
+  CHECK_OK(raw.set_image(fp::nothrow, camera, frame, h, w));
+  CHECK_CODE(raw.set_image(fp::nothrow, camera, frame, h, w + 1), FP_STATUS_SHAPE_MISMATCH);
+  CHECK_OK(raw.set_state(fp::nothrow, state));
+  CHECK_OK(raw.set_task(fp::nothrow, task.c_str()));
+  CHECK_OK(raw.check(fp::nothrow));
+  std::vector<float> wa(H * R, kSentinel), ca(H * R, kSentinel);
+  CHECK_OK(policy.infer_raw(fp::nothrow, raw, {}, 11, nullptr, wa));
+  CHECK_C(fp_policy_infer_raw(policy.get(), raw.get(), nullptr, 0, 11, nullptr, ca.data(),
+                              ca.size(), nullptr, 0),
+          FP_STATUS_OK);
+  CHECK(same_bits(wa, ca) && !all_sentinel(wa), "infer_raw differs from the C API's");
+  CHECK_OK(raw.set_task(fp::nothrow, ""));
+  CHECK_CODE(policy.infer_raw(fp::nothrow, raw, {}, 11, nullptr, wa), FP_STATUS_INVALID_ARGUMENT);
+#if FAILPATCH_HPP_EXCEPTIONS
+  fp::RawObservation tr = fp::RawObservation::create(dir);
+  tr.set_image(camera, frame, h, w).set_state(state).set_task(task);
+  CHECK(tr.prompt().rfind("Task: ", 0) == 0, "prompt %s", tr.prompt().c_str());
+  std::vector<float> ta(H * R);
+  policy.infer_raw(tr, {}, 11, nullptr, ta);
+  CHECK(same_bits(ta, ca), "throwing infer_raw");
+  tr.set_task(" ");
+  CHECK_THROWS(policy.infer_raw(tr, {}, 11, nullptr, ta), FP_STATUS_INVALID_ARGUMENT, "task");
+#endif
+  std::printf("test_cpp: fp::RawObservation (%s %zux%zu): infer_raw == C API\n", camera, h, w);
+}
+
 }  // namespace
 
 int main(int argc, char **argv) {
@@ -670,6 +730,7 @@ int main(int argc, char **argv) {
   test_reb_and_patch(reb, workdir);
   test_policy(dir, reb, wrong, workdir);
   test_controller_and_shm(dir, reb, wrong);
+  test_raw(workdir);
   std::printf("test_cpp: %d checks, %d failures\n", checks, failures);
   return failures == 0 ? 0 : 1;
 }
