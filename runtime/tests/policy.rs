@@ -241,9 +241,9 @@ fn malformed_policy_directories_get_typed_errors() {
         (
             "version",
             Box::new(|m| {
-                m.insert("version".into(), 2.into());
+                m.insert("version".into(), 3.into());
             }),
-            "version 1",
+            "versions 1 and 2",
         ),
         (
             "horizon",
