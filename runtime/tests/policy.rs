@@ -106,6 +106,19 @@ fn reference_cases_through(surface: &dyn Surface) {
 
 #[test]
 fn both_backends_reproduce_the_onnxruntime_reference() {
+    // The external-data case keeps its large weights outside the graphs (the backends read
+    // them: tract from the directory, ONNX Runtime from memory); only the projection's
+    // tensors are read in for the cut.
+    let ext = cases()
+        .into_iter()
+        .find(|c| c.name.contains("external"))
+        .expect("external case");
+    let export = failpatch::policy::PolicyExport::load(&ext.policy).unwrap();
+    assert_eq!(export.spec.step.external_data, ["step.onnx.data"]);
+    assert_eq!(
+        export.spec.prefix.as_ref().unwrap().external_data,
+        ["prefix.onnx.data"]
+    );
     reference_cases_through(&RustApi {
         kernel: failpatch::kernels::Kernel::detect(),
     });

@@ -321,15 +321,25 @@ def build_models(p, W):
     return prefix, step
 
 
-def make_policy(out_dir, **params):
-    """Write a contract-2 policy directory; returns the manifest dict."""
+def make_policy(out_dir, external_data=False, **params):
+    """Write a contract-2 policy directory; returns the manifest dict. `external_data`
+    stores every initializer outside the ONNX files (`<graph>.onnx.data`), as exports over
+    protobuf's 2 GB limit must."""
     p = resolve_params(**params)
     W, q01, q99 = draw_weights(p)
     prefix, step = build_models(p, W)
     os.makedirs(out_dir, exist_ok=True)
-    onnx.save_model(step, os.path.join(out_dir, "step.onnx"))
+
+    def save(model, name):
+        if external_data:
+            onnx.save_model(model, os.path.join(out_dir, name), save_as_external_data=True,
+                            all_tensors_to_one_file=True, location=name + ".data", size_threshold=0)
+        else:
+            onnx.save_model(model, os.path.join(out_dir, name))
+
+    save(step, "step.onnx")
     if prefix is not None:
-        onnx.save_model(prefix, os.path.join(out_dir, "prefix.onnx"))
+        save(prefix, "prefix.onnx")
     ordinary = p["variant"] in ("gemm", "matmul")
     if not ordinary:
         R.write_safetensors(os.path.join(out_dir, "action_proj.safetensors"),

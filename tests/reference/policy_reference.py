@@ -363,6 +363,9 @@ POLICIES = {
     "small1": dict(SMALL1, variant="split", seed=11),
     "small2": dict(SMALL2, variant="split", seed=12),
     "small2_gemm_omitted": dict(SMALL2, variant="gemm", seed=12, hidden_output_mode="omitted"),
+    # ONNX external data (how exports over 2 GB are stored), on a graph the runtime cuts.
+    "small2_gemm_external": dict(SMALL2, variant="gemm", seed=12, hidden_output_mode="omitted",
+                                 external_data=True),
 }
 # REB name -> (d, d_e, K, A or None (no action_proj), seed, kind, policy whose W_v is copied)
 # kind: "mixed" (router bias tuned so that Null and an expert both occur, with a margin),
@@ -394,6 +397,7 @@ CASES = [
     ("small2_base", "small2", None, 4),
     ("small2_reb_mixed", "small2", "reb_small2", 4),
     ("small2_gemm_omitted_reb_mixed", "small2_gemm_omitted", "reb_small2", 4),
+    ("small2_gemm_external_reb_mixed", "small2_gemm_external", "reb_small2", 4),
 ]
 MIN_MARGIN = 0.05  # smallest top-2 router logit gap of any step in a natural/mixed case
 

@@ -139,12 +139,22 @@ impl Graph {
         threads: usize,
     ) -> Result<Self, BackendError> {
         let env = environment()?;
-        let session = Session::builder(env)
+        let mut builder = Session::builder(env)
             .map_err(|e| load_err(graph, e))?
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| load_err(graph, e))?
             .with_intra_threads(threads)
-            .map_err(|e| load_err(graph, e))?
+            .map_err(|e| load_err(graph, e))?;
+        // A model from memory has no directory: hand ONNX Runtime its external data files.
+        for location in &graph.external_data {
+            let path = graph.dir().join(location);
+            let bytes = std::fs::read(&path)
+                .map_err(|e| load_err(graph, format!("external data {}: {e}", path.display())))?;
+            builder = builder
+                .with_external_initializer_file_in_memory(location, bytes.into())
+                .map_err(|e| load_err(graph, e))?;
+        }
+        let session = builder
             .commit_from_memory(&graph.bytes)
             .map_err(|e| load_err(graph, e))?;
         let mut feeds = Vec::new();

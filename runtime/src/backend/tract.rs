@@ -72,8 +72,11 @@ impl Graph {
             .proto_model_for_read(&mut &graph.bytes[..])
             .map_err(|e| load_err(graph, e))?;
         crate::export::graph::cumsum_in_int32(&mut proto);
+        // External data (large exports) is read relative to the graph's own directory.
+        let dir = graph.dir().to_str();
         let mut model = onnx
-            .model_for_proto_model(&proto)
+            .parse(&proto, dir)
+            .map(|parsed| parsed.model)
             .map_err(|e| load_err(graph, format!("{e:?}")))?;
         let mut feeds = Vec::new();
         let outlets = model

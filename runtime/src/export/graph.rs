@@ -74,6 +74,17 @@ pub struct PreparedGraph {
     pub inputs: Vec<GraphInput>,
     /// Output names, in order.
     pub outputs: Vec<String>,
+    /// The files holding ONNX external data (`location` of the initializers stored outside
+    /// the model, relative to its directory), each once; empty for a self-contained model.
+    /// Models over protobuf's 2 GB limit are exported this way.
+    pub external_data: Vec<String>,
+}
+
+impl PreparedGraph {
+    /// The directory external data locations are relative to.
+    pub fn dir(&self) -> &Path {
+        self.path.parent().unwrap_or(Path::new("."))
+    }
 }
 
 /// `W_v` `[A, d]` and `b_v` `[A]` lifted from `action_out_proj`.
@@ -104,6 +115,70 @@ pub fn read_model(path: &Path) -> Result<pb::ModelProto, GraphError> {
     Ok(model)
 }
 
+/// Reads external data (ONNX `data_location` EXTERNAL: `location`, `offset`, `length`
+/// relative to the model's directory) into `raw_data` for the initializers whose dims
+/// `wanted` accepts; the others stay outside, for the backends to read.
+fn inline_external_data(
+    model: &mut pb::ModelProto,
+    path: &Path,
+    wanted: impl Fn(&[i64]) -> bool,
+) -> Result<(), GraphError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let corrupt = |reason: String| GraphError::Corrupt {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let Some(graph) = model.graph.as_mut() else {
+        return Ok(());
+    };
+    for t in &mut graph.initializer {
+        if t.data_location != Some(1) || !wanted(&t.dims) {
+            continue;
+        }
+        let key = |k: &str| {
+            t.external_data
+                .iter()
+                .find(|e| e.key == k)
+                .map(|e| e.value.clone())
+        };
+        let location = key("location").ok_or_else(|| {
+            corrupt(format!(
+                "initializer `{}`: external data without a location",
+                t.name
+            ))
+        })?;
+        let number = |k: &str| -> Result<Option<u64>, GraphError> {
+            key(k)
+                .map(|v| {
+                    v.parse::<u64>().map_err(|_| {
+                        corrupt(format!(
+                            "initializer `{}`: external {k} `{v}` is not a number",
+                            t.name
+                        ))
+                    })
+                })
+                .transpose()
+        };
+        let offset = number("offset")?.unwrap_or(0);
+        let elements: i64 = t.dims.iter().product();
+        let length = number("length")?.unwrap_or(elements.max(0) as u64 * 4);
+        let file_path = dir.join(&location);
+        let io = |source| GraphError::Io {
+            path: file_path.clone(),
+            source,
+        };
+        let mut file = std::fs::File::open(&file_path).map_err(io)?;
+        file.seek(SeekFrom::Start(offset)).map_err(io)?;
+        let mut raw = vec![0u8; length as usize];
+        file.read_exact(&mut raw).map_err(io)?;
+        t.raw_data = raw;
+        t.data_location = Some(0);
+        t.external_data.clear();
+    }
+    Ok(())
+}
+
 /// A whole graph, unchanged (the prefix).
 pub fn prepare(path: &Path, model: pb::ModelProto) -> PreparedGraph {
     finish(path, model)
@@ -119,6 +194,13 @@ pub fn prepare_step(
     action_dim: usize,
     need_projection: bool,
 ) -> Result<(PreparedGraph, String, Option<LiftedProjection>), GraphError> {
+    // An export that stores its weights outside (over 2 GB): read the tensors shaped
+    // like `action_out_proj`'s weight or bias, which the cut below must see.
+    let (d, a) = (hidden_dim as i64, action_dim as i64);
+    inline_external_data(&mut model, path, |dims| {
+        matches!(dims, [x, y] if (*x == d && *y == a) || (*x == a && *y == d))
+            || matches!(dims, [x] | [1, x] if *x == a)
+    })?;
     let graph = model.graph.get_or_insert_with(Default::default);
     let no_proj = || GraphError::NoActionOutProj {
         path: path.to_path_buf(),
@@ -194,11 +276,23 @@ fn finish(path: &Path, model: pb::ModelProto) -> PreparedGraph {
             }
         })
         .collect();
+    let mut external_data: Vec<String> = Vec::new();
+    for t in &graph.initializer {
+        // TensorProto.DataLocation: 1 = EXTERNAL.
+        if t.data_location == Some(1) {
+            if let Some(e) = t.external_data.iter().find(|e| e.key == "location") {
+                if !external_data.contains(&e.value) {
+                    external_data.push(e.value.clone());
+                }
+            }
+        }
+    }
     PreparedGraph {
         path: path.to_path_buf(),
         outputs: graph.output.iter().map(|o| o.name.clone()).collect(),
         inputs,
         bytes: model.encode_to_vec(),
+        external_data,
     }
 }
 
