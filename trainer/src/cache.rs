@@ -11,11 +11,19 @@
 //! | `actions` | F32 `[C, H, A]` | demonstrations only: the demonstrated chunk in the policy's normalised action space |
 //! | `frames` | U8 `[C, h, w, 3]` | rollouts, optional here: one camera frame per chunk (for `failpatch annotate prepare`) |
 //!
-//! Demonstrations: for each chunk a flow time `t` is drawn from the N inference grid
-//! points `1 - i/N` and noise `ε ~ N(0, I)` (seeded), `x_t = t ε + (1 - t) a`; the
+//! Demonstrations: every chunk is cached `--draws D` times (default [`DEFAULT_DRAWS`]);
+//! each draw has its own flow time from pi0.5's training distribution,
+//! `t = 0.999 * Beta(1.5, 1) + 0.001` ([`FlowTime::Beta`], as openpi's and LeRobot's
+//! `sample_time`), and its own noise `ε ~ N(0, I)` (seeded), `x_t = t ε + (1 - t) a`; the
 //! cached `Z` is the step graph's hidden state at `(x_t, t)` and the target is the
 //! flow-matching velocity `u = ε - a`, so `W_v Z + b_v` of the base policy is its
-//! velocity prediction and `L_expert` measures the patched one.
+//! velocity prediction and `L_expert` measures the patched one. The prefix runs once per
+//! chunk, the step graph once per draw. The draws of a chunk share its `source_chunk`
+//! index, and training draws one of them afresh at every step
+//! ([`crate::data::DemoSet::source_chunk`]): the paper's live forward pass with a new
+//! `(t, ε)` per step, approximated by D cached draws. pi0.5's image augmentation is not
+//! reproduced (the observation is fed as recorded). [`FlowTime::Grid`] (the N inference
+//! grid points `1 - i/N`, the old behaviour) stays available.
 //! Rollouts: each chunk's `Z` at the first denoising step (`t = 1`, `x_t = ε`, seeded),
 //! or at `--step i` (`t = 1 - i/N`, with `x_t` from the base flow's Euler steps).
 
@@ -63,6 +71,25 @@ pub enum EpisodeKind {
     Rollouts,
 }
 
+/// Default number of cached `(t, noise)` draws per demonstration chunk (about 200 KB
+/// each at pi0.5's shapes, H 50 x d 1024 in f32).
+pub const DEFAULT_DRAWS: usize = 8;
+
+/// Where the flow times of demonstration draws come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FlowTime {
+    /// pi0.5's training distribution: `t = 0.999 * Beta(1.5, 1) + 0.001`.
+    Beta,
+    /// One of the N inference grid points `1 - i/N`, uniformly.
+    Grid,
+}
+
+/// `t = 0.999 * b + 0.001` with `b ~ Beta(1.5, 1)`; Beta(a, 1) has CDF `x^a`, so
+/// `b = U^(1/a)` for `U` uniform in (0, 1).
+pub fn sample_flow_time(rng: &mut Rng) -> f32 {
+    (0.999 * rng.uniform().powf(1.0 / 1.5) + 0.001) as f32
+}
+
 /// Options of a caching run.
 #[derive(Clone, Debug)]
 pub struct CacheOptions {
@@ -72,6 +99,10 @@ pub struct CacheOptions {
     pub step: usize,
     /// Seed of the noise and flow times.
     pub seed: u64,
+    /// Demonstrations: `(t, noise)` draws cached per chunk (at least 1).
+    pub draws: usize,
+    /// Demonstrations: the distribution of the flow times.
+    pub flow_time: FlowTime,
     /// Print a progress bar to stderr.
     pub progress: bool,
 }
@@ -307,20 +338,35 @@ pub fn cache(
     match options.kind {
         EpisodeKind::Demos => {
             let (mut target, mut task) = (Vec::new(), Vec::new());
+            let (mut source_chunk, mut flow_time) = (Vec::new(), Vec::new());
+            let draws = options.draws.max(1);
+            progress.total *= draws;
+            let mut source = 0usize;
             for e in &decoded {
                 let actions = e.actions.as_deref().unwrap_or_default();
                 for (c, obs) in e.observations.iter().enumerate() {
-                    let t = 1.0 - (rng.next_u64() % n as u64) as f32 / n as f32;
                     let act = &actions[c * h * a..(c + 1) * h * a];
-                    for (xi, &ai) in x.iter_mut().zip(act) {
-                        let eps = rng.normal();
-                        *xi = t * eps + (1.0 - t) * ai;
-                        target.push(eps - ai);
+                    policy.run_prefix(obs)?;
+                    for _ in 0..draws {
+                        let t = match options.flow_time {
+                            FlowTime::Beta => sample_flow_time(&mut rng),
+                            FlowTime::Grid => {
+                                1.0 - (rng.next_u64() % n as u64) as f32 / n as f32
+                            }
+                        };
+                        for (xi, &ai) in x.iter_mut().zip(act) {
+                            let eps = rng.normal();
+                            *xi = t * eps + (1.0 - t) * ai;
+                            target.push(eps - ai);
+                        }
+                        policy.step_hidden_states(obs, &x, t, &mut z)?;
+                        hidden.extend_from_slice(&z);
+                        task.push(ids[&e.task]);
+                        source_chunk.push(source);
+                        flow_time.push(t);
+                        progress.tick();
                     }
-                    policy.hidden_states(obs, &x, t, &mut z)?;
-                    hidden.extend_from_slice(&z);
-                    task.push(ids[&e.task]);
-                    progress.tick();
+                    source += 1;
                 }
             }
             Ok(Cached::Demos(DemoSet {
@@ -330,6 +376,8 @@ pub fn cache(
                 hidden,
                 target,
                 task,
+                source_chunk,
+                flow_time,
             }))
         }
         EpisodeKind::Rollouts => {
@@ -374,6 +422,26 @@ pub fn cache(
                 set.rollout_success.push(e.success.unwrap_or(false));
             }
             Ok(Cached::Rollouts(set))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flow_times_follow_pi05_training_distribution() {
+        // t = 0.999 b + 0.001, b ~ Beta(1.5, 1): P(b <= x) = x^1.5, mean 0.6.
+        let mut rng = Rng::new(7);
+        let t: Vec<f64> = (0..20_000).map(|_| sample_flow_time(&mut rng) as f64).collect();
+        assert!(t.iter().all(|&t| (0.001..=1.0).contains(&t)));
+        let mean = t.iter().sum::<f64>() / t.len() as f64;
+        assert!((mean - (0.999 * 0.6 + 0.001)).abs() < 0.01, "mean {mean}");
+        for x in [0.25f64, 0.5, 0.75] {
+            let below = t.iter().filter(|&&t| (t - 0.001) / 0.999 <= x).count();
+            let p = below as f64 / t.len() as f64;
+            assert!((p - x.powf(1.5)).abs() < 0.015, "P(b <= {x}) = {p}");
         }
     }
 }

@@ -10,6 +10,8 @@
 //! | `hidden` | F32 `[N, H, d]` | the policy's action hidden states `Z` of the chunk |
 //! | `target` | F32 `[N, H, A]` | the action target `u` for `W_v Z' + b_v` (pi0.5: the flow-matching velocity target `noise - action`) |
 //! | `task` | I64 `[N]` | task id (any non-negative integer) |
+//! | `flow_time` | F32 `[N]`, optional | the flow time `t` of each entry's draw (written by `failpatch cache`) |
+//! | `source_chunk` | I64 `[N]`, optional | the demonstration chunk the entry was drawn from: entries sharing it are cached `(t, noise)` draws of one chunk (`failpatch cache --draws`), and training draws one of them per step; absent = every entry is its own chunk |
 //!
 //! **Deployment rollouts** (`format = "failpatch-rollouts"`), chunks of all rollouts in
 //! rollout order, then chunk order:
@@ -88,8 +90,13 @@ pub struct DemoSet {
     pub hidden: Vec<f32>,
     /// `[N, H, A]` row-major.
     pub target: Vec<f32>,
-    /// Task id per chunk.
+    /// Task id per entry.
     pub task: Vec<u32>,
+    /// Per entry, the demonstration chunk it is a `(t, noise)` draw of (non-decreasing from
+    /// 0; `0..N` when every entry is its own chunk).
+    pub source_chunk: Vec<usize>,
+    /// Per entry, the flow time `t` of its draw (empty when not recorded).
+    pub flow_time: Vec<f32>,
 }
 
 impl DemoSet {
@@ -130,14 +137,75 @@ impl DemoSet {
                 ),
             ));
         }
-        Ok(Self {
+        let task = ids(path, "task", &task)?;
+        let source_chunk: Vec<usize> = match file.tensor("source_chunk") {
+            Err(_) => (0..task.len()).collect(),
+            Ok(_) => {
+                let (_, values) = i64_tensor(path, &file, "source_chunk", 1)?;
+                ids(path, "source_chunk", &values)?
+                    .into_iter()
+                    .map(|v| v as usize)
+                    .collect()
+            }
+        };
+        let flow_time = match file.tensor("flow_time") {
+            Err(_) => Vec::new(),
+            Ok(_) => f32_tensor(path, &file, "flow_time", 1)?.1,
+        };
+        if !flow_time.is_empty() && flow_time.len() != task.len() {
+            return Err(invalid(
+                path,
+                format!("flow_time has {} entries, task {}", flow_time.len(), task.len()),
+            ));
+        }
+        let set = Self {
             horizon: hshape[1],
             hidden_dim: hshape[2],
             action_dim: tshape[2],
             hidden,
             target,
-            task: ids(path, "task", &task)?,
-        })
+            task,
+            source_chunk,
+            flow_time,
+        };
+        set.check_sources().map_err(|reason| invalid(path, reason))?;
+        Ok(set)
+    }
+
+    /// Checks `source_chunk`: one per entry, starting at 0, each step 0 or 1, and one task
+    /// per source chunk.
+    pub fn check_sources(&self) -> Result<(), String> {
+        if self.source_chunk.len() != self.len() {
+            return Err(format!(
+                "source_chunk has {} entries, task {}",
+                self.source_chunk.len(),
+                self.len()
+            ));
+        }
+        let mut previous: Option<usize> = None;
+        for (i, &s) in self.source_chunk.iter().enumerate() {
+            let ok = match previous {
+                None => s == 0,
+                Some(p) => s == p || s == p + 1,
+            };
+            if !ok {
+                return Err(format!(
+                    "entry {i} has source_chunk {s} after {previous:?}; draws of a chunk must be stored together, chunks numbered from 0"
+                ));
+            }
+            if previous == Some(s) && self.task[i] != self.task[i - 1] {
+                return Err(format!(
+                    "entry {i}: the draws of source chunk {s} have different tasks"
+                ));
+            }
+            previous = Some(s);
+        }
+        Ok(())
+    }
+
+    /// Number of source chunks (distinct `source_chunk` values).
+    pub fn num_source_chunks(&self) -> usize {
+        self.source_chunk.last().map_or(0, |&s| s + 1)
     }
 
     /// Writes a demonstration file.
@@ -159,7 +227,7 @@ impl DemoSet {
 
     fn tensors(&self) -> Vec<(&str, Tensor<'_>)> {
         let n = self.len();
-        vec![
+        let mut tensors = vec![
             (
                 "hidden",
                 Tensor::F32(vec![n, self.horizon, self.hidden_dim], &self.hidden),
@@ -172,7 +240,18 @@ impl DemoSet {
                 "task",
                 Tensor::I64(vec![n], self.task.iter().map(|&t| t as i64).collect()),
             ),
-        ]
+            (
+                "source_chunk",
+                Tensor::I64(
+                    vec![n],
+                    self.source_chunk.iter().map(|&s| s as i64).collect(),
+                ),
+            ),
+        ];
+        if !self.flow_time.is_empty() {
+            tensors.push(("flow_time", Tensor::F32(vec![n], &self.flow_time)));
+        }
+        tensors
     }
 }
 

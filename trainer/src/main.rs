@@ -386,6 +386,22 @@ struct CacheArgs {
     /// Seed of the noise and flow times.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Demonstrations: (t, noise) draws cached per chunk; training draws one of them afresh
+    /// at every step (about 200 KB per draw at H 50, d 1024).
+    #[arg(long, default_value_t = failpatch_trainer::cache::DEFAULT_DRAWS)]
+    draws: usize,
+    /// Demonstrations: flow times from pi0.5's training distribution
+    /// (0.999 Beta(1.5, 1) + 0.001) or from the N inference grid points.
+    #[arg(long, value_enum, default_value = "beta")]
+    flow_time: FlowTimeArg,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum FlowTimeArg {
+    /// t = 0.999 Beta(1.5, 1) + 0.001 (openpi / LeRobot pi0.5 training).
+    Beta,
+    /// t = 1 - i/N, i uniform in 0..N.
+    Grid,
 }
 
 #[derive(Args)]
@@ -419,6 +435,11 @@ fn cache(args: &CacheArgs) -> CliResult {
         },
         step: args.step,
         seed: args.seed,
+        draws: args.draws,
+        flow_time: match args.flow_time {
+            FlowTimeArg::Beta => cache::FlowTime::Beta,
+            FlowTimeArg::Grid => cache::FlowTime::Grid,
+        },
         progress: true,
     };
     let backend = match args.backend {

@@ -205,6 +205,8 @@ impl SynthWorld {
             hidden: Vec::new(),
             target: Vec::new(),
             task: Vec::new(),
+            source_chunk: Vec::new(),
+            flow_time: Vec::new(),
         };
         let mut region = Vec::new();
         for task in 0..c.tasks {
@@ -216,6 +218,7 @@ impl SynthWorld {
                     .target
                     .extend(self.correct_action(&z, task, in_failure));
                 demos.hidden.extend(z);
+                demos.source_chunk.push(demos.task.len());
                 demos.task.push(task as u32);
                 region.push(in_failure);
             }

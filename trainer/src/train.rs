@@ -442,7 +442,19 @@ pub fn train(
             ..ParamsAdamW::default()
         },
     )?;
-    let demo_sampler = Sampler::new(demos.task.iter().copied().enumerate());
+    demos.check_sources().map_err(TrainError::Inputs)?;
+    // The demo sampler picks a source chunk (task-balanced), then one of its cached
+    // (t, noise) draws uniformly: a fresh draw of the chunk at every step.
+    let mut demo_draws: Vec<Vec<usize>> = vec![Vec::new(); demos.num_source_chunks()];
+    for (i, &s) in demos.source_chunk.iter().enumerate() {
+        demo_draws[s].push(i);
+    }
+    let demo_sampler = Sampler::new(
+        demo_draws
+            .iter()
+            .enumerate()
+            .map(|(s, draws)| (s, demos.task[draws[0]])),
+    );
     let prep = data.prepared;
     let plus_sampler = Sampler::new(
         prep.plus
@@ -481,7 +493,17 @@ pub fn train(
         let schedule = config.schedule(step);
         let lr = config.lr_at(step);
         opt.set_learning_rate(lr);
-        let picks = demo_sampler.draw(&mut rng, demo_n);
+        let picks: Vec<usize> = demo_sampler
+            .draw(&mut rng, demo_n)
+            .into_iter()
+            .map(|s| {
+                let draws = &demo_draws[s];
+                match draws.len() {
+                    1 => draws[0],
+                    n => draws[(rng.next_u64() % n as u64) as usize],
+                }
+            })
+            .collect();
         let demo_batch = DemoBatch {
             hidden: Tensor::from_vec(
                 gather(&demos.hidden, rows_z, &picks),

@@ -176,7 +176,7 @@ fn cache_train_and_patch_on_the_test_policy() {
 
     let demos_path = dir.path().join("demos.safetensors");
     let out = trainer()
-        .args(["cache", "--kind", "demos", "--policy"])
+        .args(["cache", "--kind", "demos", "--draws", "2", "--policy"])
         .arg(&policy_dir)
         .arg("--out")
         .arg(&demos_path)
@@ -186,7 +186,7 @@ fn cache_train_and_patch_on_the_test_policy() {
         .unwrap();
     ok(out.clone());
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("6/6 chunks"),
+        String::from_utf8_lossy(&out.stderr).contains("12/12 chunks"),
         "progress bar"
     );
     let demos = DemoSet::load(&demos_path).unwrap();
@@ -197,44 +197,43 @@ fn cache_train_and_patch_on_the_test_policy() {
             demos.hidden_dim,
             demos.action_dim
         ),
-        (6, h, d, a)
+        (12, h, d, a)
     );
     assert_eq!(
         demos.task,
-        vec![0, 0, 0, 1, 1, 1],
+        vec![0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1],
         "names get ids in sorted order: pick 0, place 1"
     );
-    // Each cached demo chunk is the step graph's output at some grid time t with
-    // x_t = t * eps + (1 - t) * a and target eps - a: recover eps from the target and
-    // check one t of the grid reproduces the cached hidden states.
-    let n = m.num_steps;
+    assert_eq!(demos.source_chunk, vec![0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]);
+    // Each cached entry is the step graph's output at its recorded flow time t (pi0.5's
+    // training distribution, 0.999 Beta(1.5, 1) + 0.001) with x_t = t * eps + (1 - t) * a
+    // and target eps - a: recover eps from the target and check the recorded t reproduces
+    // the cached hidden states; the two draws of a chunk differ.
+    assert_eq!(demos.flow_time.len(), 12);
     for (e, (obs, actions)) in demo_obs.iter().zip(&demo_actions).enumerate() {
         for c in 0..3 {
-            let i = e * 3 + c;
             let act = &actions[c * h * a..(c + 1) * h * a];
-            let eps: Vec<f32> = demos
-                .target_of(i)
-                .iter()
-                .zip(act)
-                .map(|(u, a)| u + a)
-                .collect();
-            let mut z = vec![0f32; h * d];
-            let matched = (0..n).any(|k| {
-                let t = 1.0 - k as f32 / n as f32;
-                let x: Vec<f32> = eps
+            let [i, j] = [(e * 3 + c) * 2, (e * 3 + c) * 2 + 1];
+            assert!(demos.flow_time[i] != demos.flow_time[j]);
+            assert!(demos.target_of(i) != demos.target_of(j));
+            for i in [i, j] {
+                let t = demos.flow_time[i];
+                assert!((0.001..=1.0).contains(&t), "t = {t}");
+                let x: Vec<f32> = demos
+                    .target_of(i)
                     .iter()
                     .zip(act)
-                    .map(|(e, a)| t * e + (1.0 - t) * a)
+                    .map(|(u, a)| t * (u + a) + (1.0 - t) * a)
                     .collect();
+                let mut z = vec![0f32; h * d];
                 policy.hidden_states(&obs[c], &x, t, &mut z).unwrap();
-                z.iter()
-                    .zip(demos.chunk(i))
-                    .all(|(p, q)| (p - q).abs() <= 1e-4 * (1.0 + p.abs()))
-            });
-            assert!(
-                matched,
-                "demo chunk {i} is not the step graph's output at any grid time"
-            );
+                assert!(
+                    z.iter()
+                        .zip(demos.chunk(i))
+                        .all(|(p, q)| (p - q).abs() <= 1e-4 * (1.0 + p.abs())),
+                    "demo entry {i} is not the step graph's output at its flow time {t}"
+                );
+            }
         }
     }
 
