@@ -37,9 +37,21 @@
 //! by rollout (`"3"`, `"0003"` or `"rollout_0003"`), or, for a single rollout, the answer
 //! object itself.
 //!
-//! The prompts are a reconstruction: the wording of the paper's supplement was not
-//! available, so [`system_prompt`] and [`user_prompt`] restate its definitions (failure
-//! onset chunk, reliable success) and ask for exactly the answer schema above.
+//! The prompts are ours, written from the paper's protocol (its wording was not
+//! available): an expert manipulation analyst reads an ordered contact sheet (one
+//! head-camera frame per chunk for rollouts of at most [`DEFAULT_MAX_TILES`] chunks, else
+//! that many evenly spaced chunks; shorter side 224 px; every tile labelled with its
+//! 0-based chunk index) with the task instruction and the terminal outcome. A failure's
+//! onset is the earliest chunk where a visible, actionable mistake or wrong commitment
+//! begins that will likely cause the failure if not corrected (not the moment it becomes
+//! irreversible; with several errors, the first). A success is reliable only without a
+//! visually apparent substantive deviation (failed grasp, collision, incorrect placement,
+//! wrong object, prolonged stall, retry); short jitter that does not disrupt progress does
+//! not count. The answer: `failure_onset_chunk` (int|null), `confidence` (0-1),
+//! `failure_type` (string|null), `notes`, `reliable_success` (bool|null): for a failure
+//! `reliable_success` is null, for a success onset and type are null, and a field the
+//! frames cannot decide is null with the reason in `notes`. A failure without an onset is
+//! accepted (with its reason), counted, and left out of H+ and H- ([`crate::prep`]).
 
 use crate::data::{DataError, Labels, RolloutLabel, RolloutSet};
 use safetensors::tensor::TensorView;
@@ -56,6 +68,9 @@ pub const MANIFEST_FORMAT: &str = "failpatch-annotate";
 pub const REQUEST_FORMAT: &str = "failpatch-annotate-request";
 /// Default length of a frame's shorter side on the contact sheet (pixels).
 pub const DEFAULT_SHORT_SIDE: usize = 224;
+/// Default largest number of tiles on a contact sheet: every chunk up to this many, else
+/// this many evenly spaced chunks.
+pub const DEFAULT_MAX_TILES: usize = 24;
 /// Height of the label strip above every frame (pixels).
 pub const LABEL_HEIGHT: usize = 32;
 /// Gap between cells and around the sheet (pixels).
@@ -215,11 +230,13 @@ pub enum AnswerError {
         /// The value given.
         value: f64,
     },
-    /// A failed rollout without an onset.
-    #[error("rollout {rollout}: field `failure_onset_chunk` is null, but the rollout failed (a failure needs its onset chunk)")]
-    FailureWithoutOnset {
+    /// A field is null (undecided) without a reason in `notes`.
+    #[error("rollout {rollout}: field `{field}` is null (undecided), but `notes` gives no reason")]
+    NullWithoutReason {
         /// The rollout index.
         rollout: usize,
+        /// The null field.
+        field: &'static str,
     },
     /// A successful rollout with an onset.
     #[error("rollout {rollout}: field `failure_onset_chunk` is {onset}, but the rollout succeeded (a success has none: null)")]
@@ -653,15 +670,33 @@ impl SheetLayout {
     }
 }
 
-/// Renders the contact sheet of an episode: every frame resized so that its shorter side
-/// is `short_side`, labelled "chunk i"; returns the layout and the RGB bytes.
+/// The chunks shown on a sheet of at most `max_tiles` tiles: all `chunks` when they fit,
+/// else `max_tiles` evenly spaced ones from the first to the last
+/// (`round(j (C - 1) / (max_tiles - 1))`).
+pub fn shown_chunks(chunks: usize, max_tiles: usize) -> Vec<usize> {
+    if chunks <= max_tiles || max_tiles == 0 {
+        return (0..chunks).collect();
+    }
+    if max_tiles == 1 {
+        return vec![0];
+    }
+    let span = (chunks - 1) as f64 / (max_tiles - 1) as f64;
+    (0..max_tiles)
+        .map(|j| (j as f64 * span).round() as usize)
+        .collect()
+}
+
+/// Renders the contact sheet of an episode: the frames of `shown` (chunk indices, in
+/// order) resized so that their shorter side is `short_side`, tile j labelled
+/// "chunk shown[j]"; returns the layout and the RGB bytes.
 pub fn contact_sheet(
     episode: &Episode,
+    shown: &[usize],
     short_side: usize,
     columns: usize,
 ) -> (SheetLayout, Vec<u8>) {
     let (fh, fw) = scaled_size(episode.height, episode.width, short_side);
-    let layout = SheetLayout::new(episode.chunks, fh, fw, columns);
+    let layout = SheetLayout::new(shown.len(), fh, fw, columns);
     let (width, height) = (layout.width(), layout.height());
     let mut image: Vec<u8> = BACKGROUND
         .iter()
@@ -669,8 +704,8 @@ pub fn contact_sheet(
         .cycle()
         .take(width * height * 3)
         .collect();
-    for i in 0..episode.chunks {
-        let frame = resize_rgb(episode.frame(i), episode.height, episode.width, fh, fw);
+    for (i, &chunk) in shown.iter().enumerate() {
+        let frame = resize_rgb(episode.frame(chunk), episode.height, episode.width, fh, fw);
         let (x, y) = layout.frame_origin(i);
         for r in 0..fh {
             let dst = ((y + r) * width + x) * 3;
@@ -678,7 +713,14 @@ pub fn contact_sheet(
         }
         let (lx, ly) = layout.label_origin(i);
         let text_y = ly + (LABEL_HEIGHT - 7 * FONT_SCALE) / 2;
-        draw_text(&mut image, width, lx + 2, text_y, lx + fw, &chunk_label(i));
+        draw_text(
+            &mut image,
+            width,
+            lx + 2,
+            text_y,
+            lx + fw,
+            &chunk_label(chunk),
+        );
     }
     (layout, image)
 }
@@ -710,36 +752,41 @@ pub fn write_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result
     writer.finish().map_err(png_error)
 }
 
-/// The system prompt (a reconstruction of the paper's; see the module docs).
+/// The system prompt (ours, from the paper's protocol; see the module docs).
 pub fn system_prompt() -> &'static str {
-    "You are an expert annotator of robot manipulation rollouts. You review deployment \
-rollouts of a vision-language-action robot policy and locate where a failure begins.
+    "You are an expert analyst of robot manipulation. You review rollouts of a \
+vision-language-action policy and judge, from camera frames alone, where things start to go \
+wrong.
 
-The policy acts in chunks: from one observation it predicts a chunk of actions, executes \
-part of it, then replans from a new observation. You are shown one camera frame per chunk, \
-taken at the first step of the chunk, arranged in a grid in temporal order (left to right, \
-then top to bottom) and labelled \"chunk 0\", \"chunk 1\", and so on. The frame of chunk i \
-shows the scene just before the robot executes chunk i.
+The policy works in chunks: from one observation it predicts a short sequence of actions, \
+executes it, then plans again from a new observation. You see an ordered contact sheet: one \
+head-camera frame per chunk, taken when the chunk starts, in temporal order (left to right, \
+then top to bottom). Every tile carries its 0-based chunk index (\"chunk 0\", \"chunk 1\", \
+...). Long rollouts show an evenly spaced subset of their chunks; the labels then skip \
+indices, and the index on a tile is always the chunk's true index. You are also given the \
+task instruction and the terminal outcome, which the environment measured: take it as \
+given and do not judge it again.
 
-Definitions:
-- Failure onset chunk (failed rollouts only): the earliest chunk from which the rollout is \
-on its way to the failure, i.e. the first chunk whose frame shows the error that leads to \
-the failure beginning or already present (for example a misaligned approach, a missed or \
-slipping grasp, a collision, a dropped or knocked-over object, the wrong object, or the \
-robot stalling). That chunk and every later chunk count as failure-associated; every \
-earlier chunk must look like normal progress on the task. If the rollout looks wrong from \
-the first frame, the onset is chunk 0. If nothing visibly goes wrong (for example a \
-timeout after slow progress), give the first chunk after which the task makes no further \
-progress.
-- Reliable success (successful rollouts only): the task was completed cleanly, with no \
-near-failure: no slipped or repeated grasps, no collisions, no objects knocked over, no \
-recovered mistakes, no long hesitation. A success that needed a recovery is not reliable.
+For a FAILED rollout, find the failure onset chunk: the earliest chunk at which a visible, \
+actionable mistake or wrong commitment begins that will likely cause the failure if nobody \
+corrects it. Examples: an approach aimed beside the object, a grasp closing on nothing or on \
+the wrong part, reaching for the wrong object, a collision, an object starting to slip, \
+a placement heading to the wrong spot, the arm stopping its progress. Mark where the \
+mistake begins, not the later moment at which it can no longer be undone. When there are \
+several mistakes, mark the first one. If the very first frame already shows it, the onset \
+is chunk 0.
 
-The outcome of the rollout (success or failure) was measured by the environment and is \
-given to you; trust it and do not judge it again.
+For a SUCCESSFUL rollout, decide whether it is a reliable success: reliable only if the \
+frames show no visually apparent substantive deviation, that is no failed or repeated \
+grasp, no collision, no incorrect placement that had to be fixed, no wrong object, no \
+prolonged stall and no retry. Brief jitter or hesitation that does not disrupt progress \
+does not count as a deviation.
 
-Answer with a single JSON object and nothing else (no prose, no markdown), with exactly \
-these keys: failure_onset_chunk, confidence, failure_type, notes, reliable_success."
+If the frames do not let you decide a field (the onset of a failure, or the reliability of \
+a success), set that field to null and say why in notes; do not guess.
+
+Answer with one JSON object and nothing else (no prose, no markdown), with exactly these \
+keys: failure_onset_chunk, confidence, failure_type, notes, reliable_success."
 }
 
 /// The JSON form of the answer, shown in the user prompt (`chunks` = C).
@@ -747,36 +794,45 @@ pub fn answer_template(chunks: usize) -> String {
     let last = chunks.saturating_sub(1);
     format!(
         "{{
-  \"failure_onset_chunk\": <integer from 0 to {last}, or null>,
-  \"confidence\": <number from 0 to 1: how sure you are of failure_onset_chunk (failure) or of reliable_success (success)>,
-  \"failure_type\": <string: a short category of the failure, e.g. \"missed_grasp\", \"slip_or_drop\", \"collision\", \"misalignment\", \"wrong_object\", \"stalled\", \"other\"; \"\" for a success>,
-  \"notes\": <string: one or two sentences on what you see at the onset, or why the success is or is not reliable>,
-  \"reliable_success\": <true or false>
+  \"failure_onset_chunk\": <failure: integer from 0 to {last} (a chunk index), or null if the frames cannot decide; success: null>,
+  \"confidence\": <number from 0 to 1: how sure you are of your answer (the onset for a failure, the reliability for a success)>,
+  \"failure_type\": <failure: short category such as \"missed_grasp\", \"slip_or_drop\", \"collision\", \"misalignment\", \"wrong_object\", \"wrong_placement\", \"stalled\", \"other\", or null if undecided; success: null>,
+  \"notes\": <string: one or two sentences on what you see at the onset, or why the success is or is not reliable; the reason for any null field>,
+  \"reliable_success\": <success: true or false, or null if the frames cannot decide; failure: null>
 }}"
     )
 }
 
-/// The user prompt of one rollout: the instruction, the outcome, the number of chunks and
-/// the exact answer schema.
-pub fn user_prompt(instruction: &str, success: bool, chunks: usize) -> String {
+/// The user prompt of one rollout: the instruction, the outcome, the chunks on the sheet
+/// (`shown`, of `chunks` in all) and the exact answer schema.
+pub fn user_prompt(instruction: &str, success: bool, chunks: usize, shown: &[usize]) -> String {
     let last = chunks.saturating_sub(1);
     let (outcome, question, rules) = if success {
         (
-            "SUCCESS: the robot completed the task.".to_string(),
-            "Decide whether this is a reliable success (completed cleanly, with no near-failure or recovered mistake).".to_string(),
-            "failure_onset_chunk must be null; failure_type must be \"\"; reliable_success is true only for a clean success; confidence is how sure you are of reliable_success.".to_string(),
+            "SUCCESS: the robot completed the task.",
+            "Decide whether this is a reliable success: no visually apparent substantive deviation (failed grasp, collision, incorrect placement, wrong object, prolonged stall, retry); brief jitter that does not disrupt progress does not count.",
+            "failure_onset_chunk must be null; failure_type must be null; reliable_success is true, false, or null when the frames cannot decide (give the reason in notes).".to_string(),
         )
     } else {
         (
-            "FAILURE: the robot did not complete the task.".to_string(),
-            "Find the failure onset chunk: the first chunk from which the rollout is on its way to this failure.".to_string(),
-            format!("failure_onset_chunk must be an integer from 0 to {last}; reliable_success must be false; confidence is how sure you are of failure_onset_chunk."),
+            "FAILURE: the robot did not complete the task.",
+            "Find the failure onset chunk: the earliest chunk where a visible, actionable mistake or wrong commitment begins that will likely cause this failure if not corrected (where it begins, not where it becomes irreversible; with several mistakes, the first).",
+            format!("failure_onset_chunk is an integer from 0 to {last}, or null when the frames cannot decide (give the reason in notes); reliable_success must be null."),
+        )
+    };
+    let sheet = if shown.len() == chunks {
+        format!("The image shows {chunks} frames, labelled chunk 0 to chunk {last}, one per action chunk in temporal order ({chunks} chunks in all).")
+    } else {
+        format!(
+            "The rollout has {chunks} chunks (0 to {last}); the image shows {} of them, evenly spaced, in temporal order, each labelled with its chunk index: {}.",
+            shown.len(),
+            shown.iter().map(|c| c.to_string()).collect::<Vec<_>>().join(", ")
         )
     };
     format!(
         "Task instruction: {instruction}
 Outcome (measured by the environment): {outcome}
-The image shows {chunks} frames, labelled chunk 0 to chunk {last}, one per action chunk in temporal order ({chunks} chunks in all).
+{sheet}
 
 {question}
 Rules for this rollout: {rules}
@@ -796,9 +852,9 @@ pub fn answer_schema(chunks: usize) -> Value {
         "properties": {
             "failure_onset_chunk": {"type": ["integer", "null"], "minimum": 0, "maximum": chunks.saturating_sub(1)},
             "confidence": {"type": "number", "minimum": 0, "maximum": 1},
-            "failure_type": {"type": "string"},
+            "failure_type": {"type": ["string", "null"]},
             "notes": {"type": "string"},
-            "reliable_success": {"type": "boolean"}
+            "reliable_success": {"type": ["boolean", "null"]}
         }
     })
 }
@@ -822,6 +878,8 @@ pub struct Request {
     pub success: bool,
     /// C.
     pub chunks: usize,
+    /// The chunks on the sheet, tile by tile (all of them when C <= max tiles).
+    pub shown_chunks: Vec<usize>,
     /// The contact sheet.
     pub contact_sheet: PathBuf,
     /// Where everything sits on the sheet.
@@ -845,8 +903,10 @@ pub struct Request {
 pub struct PrepareConfig {
     /// Shorter side of every frame on the sheet.
     pub short_side: usize,
-    /// Cells per row (0: `ceil(sqrt(C))`).
+    /// Cells per row (0: `ceil(sqrt(tiles))`).
     pub columns: usize,
+    /// Most tiles on a sheet (see [`shown_chunks`]; 0: no limit).
+    pub max_tiles: usize,
 }
 
 impl Default for PrepareConfig {
@@ -854,6 +914,7 @@ impl Default for PrepareConfig {
         Self {
             short_side: DEFAULT_SHORT_SIDE,
             columns: 0,
+            max_tiles: DEFAULT_MAX_TILES,
         }
     }
 }
@@ -896,7 +957,8 @@ pub fn prepare(
         let episode = Episode::load(path)?;
         let dir = out.join(rollout_dir_name(i));
         mkdir(&dir)?;
-        let (layout, image) = contact_sheet(&episode, config.short_side, config.columns);
+        let shown = shown_chunks(episode.chunks, config.max_tiles);
+        let (layout, image) = contact_sheet(&episode, &shown, config.short_side, config.columns);
         let sheet = dir.join("contact_sheet.png");
         write_png(&sheet, layout.width(), layout.height(), &image)?;
         let system = system_prompt().to_string();
@@ -904,6 +966,7 @@ pub fn prepare(
             episode.instruction_or_task(),
             episode.success,
             episode.chunks,
+            &shown,
         );
         let (system_file, user_file) = (dir.join("system_prompt.txt"), dir.join("user_prompt.txt"));
         write_text(&system_file, &system)?;
@@ -917,6 +980,7 @@ pub fn prepare(
             instruction: episode.instruction_or_task().to_string(),
             success: episode.success,
             chunks: episode.chunks,
+            shown_chunks: shown,
             contact_sheet: sheet,
             layout,
             system_prompt_file: system_file,
@@ -957,7 +1021,7 @@ pub struct RolloutInfo {
 /// The validated answer of one rollout (the VLM's part of a [`RolloutLabel`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Answer {
-    /// Onset chunk (failures) or `None` (successes).
+    /// Onset chunk of a failure (`None`: a success, or a failure the frames could not decide).
     pub failure_onset_chunk: Option<usize>,
     /// Confidence in `[0, 1]`.
     pub confidence: f64,
@@ -965,8 +1029,9 @@ pub struct Answer {
     pub failure_type: String,
     /// Notes (`null` reads as empty).
     pub notes: String,
-    /// Whether a success went cleanly (always false for a failure).
-    pub reliable_success: bool,
+    /// Whether a success went without a substantive deviation (`None`: a failure, or a
+    /// success the frames could not decide).
+    pub reliable_success: Option<bool>,
 }
 
 impl Answer {
@@ -1035,8 +1100,9 @@ fn describe(value: &Value) -> String {
 }
 
 /// Validates an answer object against its rollout: types, ranges, and agreement with
-/// the outcome (a failure needs an onset in `0..C` and cannot be a reliable success; a
-/// success has no onset). Keys outside the schema are ignored.
+/// the outcome (a failure's onset is in `0..C` or null, and it cannot be a reliable
+/// success; a success has no onset; a null onset of a failure or null reliability of a
+/// success needs its reason in `notes`). Keys outside the schema are ignored.
 pub fn validate_answer(value: &Value, info: &RolloutInfo) -> Result<Answer, AnswerError> {
     let rollout = info.rollout;
     let object = value.as_object().ok_or_else(|| AnswerError::NotJson {
@@ -1107,17 +1173,28 @@ pub fn validate_answer(value: &Value, info: &RolloutInfo) -> Result<Answer, Answ
     let failure_type = text_field("failure_type")?;
     let notes = text_field("notes")?;
     let reliable_value = field("reliable_success")?;
-    let reliable_success = reliable_value
-        .as_bool()
-        .ok_or_else(|| wrong("reliable_success", "a boolean", reliable_value))?;
+    let reliable_success = match reliable_value {
+        Value::Null => None,
+        other => Some(
+            other
+                .as_bool()
+                .ok_or_else(|| wrong("reliable_success", "a boolean or null", other))?,
+        ),
+    };
+    let unexplained = |field: &'static str| AnswerError::NullWithoutReason { rollout, field };
     match (info.success, onset) {
-        (false, None) => return Err(AnswerError::FailureWithoutOnset { rollout }),
+        (false, None) if notes.trim().is_empty() => return Err(unexplained("failure_onset_chunk")),
         (true, Some(onset)) => return Err(AnswerError::SuccessWithOnset { rollout, onset }),
         _ => {}
     }
-    if !info.success && reliable_success {
+    if !info.success && reliable_success == Some(true) {
         return Err(AnswerError::ReliableFailure { rollout });
     }
+    if info.success && reliable_success.is_none() && notes.trim().is_empty() {
+        return Err(unexplained("reliable_success"));
+    }
+    // A failure's reliability is null (an older answer's `false` reads the same).
+    let reliable_success = if info.success { reliable_success } else { None };
     Ok(Answer {
         failure_onset_chunk: onset,
         confidence,
@@ -1351,9 +1428,12 @@ pub struct PrepareArgs {
     /// Shorter side of every frame on the contact sheet, in pixels.
     #[arg(long, default_value_t = DEFAULT_SHORT_SIDE)]
     pub short_side: usize,
-    /// Frames per row (0: ceil(sqrt(chunks))).
+    /// Frames per row (0: ceil(sqrt(tiles))).
     #[arg(long, default_value_t = 0)]
     pub columns: usize,
+    /// Most frames on a sheet: every chunk when the rollout has at most this many, else this many evenly spaced chunks (0: no limit).
+    #[arg(long, default_value_t = DEFAULT_MAX_TILES)]
+    pub max_tiles: usize,
 }
 
 /// Arguments of `annotate ingest`.
@@ -1380,6 +1460,7 @@ pub fn run(command: AnnotateCommand) -> Result<(), Box<dyn std::error::Error>> {
             let config = PrepareConfig {
                 short_side: args.short_side,
                 columns: args.columns,
+                max_tiles: args.max_tiles,
             };
             let requests = prepare(&args.episodes, &args.out, &config)?;
             for r in &requests {
@@ -1397,13 +1478,19 @@ pub fn run(command: AnnotateCommand) -> Result<(), Box<dyn std::error::Error>> {
             let labels = ingest(&args.prepared, &args.answers, args.rollouts.as_deref())?;
             labels.save(&args.out)?;
             let failed = labels.rollouts.iter().filter(|l| !l.success).count();
-            let reliable = labels
+            let reliable = labels.rollouts.iter().filter(|l| l.is_reliable()).count();
+            let no_onset = labels
                 .rollouts
                 .iter()
-                .filter(|l| l.reliable_success)
+                .filter(|l| l.is_failure_without_onset())
+                .count();
+            let undecided = labels
+                .rollouts
+                .iter()
+                .filter(|l| l.success && l.reliable_success.is_none())
                 .count();
             println!(
-                "{}: {} rollouts ({failed} failed, {reliable} reliable successes)",
+                "{}: {} rollouts ({failed} failed, {no_onset} of them without an onset and left out of H+ and H-; {reliable} reliable successes, {undecided} successes undecided)",
                 args.out.display(),
                 labels.rollouts.len()
             );

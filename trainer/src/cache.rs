@@ -350,9 +350,7 @@ pub fn cache(
                     for _ in 0..draws {
                         let t = match options.flow_time {
                             FlowTime::Beta => sample_flow_time(&mut rng),
-                            FlowTime::Grid => {
-                                1.0 - (rng.next_u64() % n as u64) as f32 / n as f32
-                            }
+                            FlowTime::Grid => 1.0 - (rng.next_u64() % n as u64) as f32 / n as f32,
                         };
                         for (xi, &ai) in x.iter_mut().zip(act) {
                             let eps = rng.normal();
@@ -434,7 +432,9 @@ mod tests {
     fn flow_times_follow_pi05_training_distribution() {
         // t = 0.999 b + 0.001, b ~ Beta(1.5, 1): P(b <= x) = x^1.5, mean 0.6.
         let mut rng = Rng::new(7);
-        let t: Vec<f64> = (0..20_000).map(|_| sample_flow_time(&mut rng) as f64).collect();
+        let t: Vec<f64> = (0..20_000)
+            .map(|_| sample_flow_time(&mut rng) as f64)
+            .collect();
         assert!(t.iter().all(|&t| (0.001..=1.0).contains(&t)));
         let mean = t.iter().sum::<f64>() / t.len() as f64;
         assert!((mean - (0.999 * 0.6 + 0.001)).abs() < 0.01, "mean {mean}");

@@ -155,7 +155,11 @@ impl DemoSet {
         if !flow_time.is_empty() && flow_time.len() != task.len() {
             return Err(invalid(
                 path,
-                format!("flow_time has {} entries, task {}", flow_time.len(), task.len()),
+                format!(
+                    "flow_time has {} entries, task {}",
+                    flow_time.len(),
+                    task.len()
+                ),
             ));
         }
         let set = Self {
@@ -168,7 +172,8 @@ impl DemoSet {
             source_chunk,
             flow_time,
         };
-        set.check_sources().map_err(|reason| invalid(path, reason))?;
+        set.check_sources()
+            .map_err(|reason| invalid(path, reason))?;
         Ok(set)
     }
 
@@ -422,18 +427,39 @@ pub struct RolloutLabel {
     pub rollout: usize,
     /// Terminal outcome (must equal the rollout file's).
     pub success: bool,
-    /// A success that went cleanly (no near-failure); only those feed H+ and the prototypes.
-    pub reliable_success: bool,
-    /// First chunk at which the failure is under way; required for failures, absent for successes.
+    /// Successes: whether it went without a visible substantive deviation; only reliable
+    /// successes feed H+ and the prototypes. `null` for a failure, and for a success the
+    /// frames could not decide (then it counts as not reliable). Older files write `false`
+    /// for failures, which reads the same.
+    pub reliable_success: Option<bool>,
+    /// Failures: the first chunk where a visible, actionable mistake begins; `null` for a
+    /// success, and for a failure whose onset the frames could not decide (kept and
+    /// counted, but in neither H+ nor H-).
     pub failure_onset_chunk: Option<usize>,
     /// The annotator's confidence in `[0, 1]`.
     pub confidence: f64,
-    /// Free-form failure category (empty for successes).
-    #[serde(default)]
+    /// Free-form failure category (empty for successes and undecided failures).
+    #[serde(default, deserialize_with = "null_as_empty")]
     pub failure_type: String,
-    /// Free-form notes.
-    #[serde(default)]
+    /// Free-form notes (the reason when a field is null).
+    #[serde(default, deserialize_with = "null_as_empty")]
     pub notes: String,
+}
+
+fn null_as_empty<'de, D: serde::Deserializer<'de>>(d: D) -> Result<String, D::Error> {
+    Ok(<Option<String> as serde::Deserialize>::deserialize(d)?.unwrap_or_default())
+}
+
+impl RolloutLabel {
+    /// A success labelled reliable.
+    pub fn is_reliable(&self) -> bool {
+        self.success && self.reliable_success == Some(true)
+    }
+
+    /// A failure whose onset is unknown.
+    pub fn is_failure_without_onset(&self) -> bool {
+        !self.success && self.failure_onset_chunk.is_none()
+    }
 }
 
 /// `labels.json`: `{"format": "failpatch-labels", "version": 1, "rollouts": [RolloutLabel, ...]}`.
@@ -484,8 +510,8 @@ impl Labels {
     }
 
     /// Checks the labels against the rollouts: one label per rollout in order, outcomes
-    /// equal, a failure has an onset inside the rollout, a success has none, only a
-    /// success can be reliable, confidence in `[0, 1]`.
+    /// equal, a failure's onset (when known) inside the rollout, a success has none, only
+    /// a success can be reliable, confidence in `[0, 1]`.
     pub fn validate(&self, rollouts: &RolloutSet) -> Result<(), DataError> {
         if self.rollouts.len() != rollouts.num_rollouts() {
             return Err(DataError::Label {
@@ -516,9 +542,6 @@ impl Labels {
                 )));
             }
             match (label.success, label.failure_onset_chunk) {
-                (false, None) => {
-                    return Err(err("a failed rollout needs failure_onset_chunk".into()))
-                }
                 (true, Some(c)) => {
                     return Err(err(format!(
                         "a successful rollout has failure_onset_chunk {c}"
@@ -532,7 +555,7 @@ impl Labels {
                 }
                 _ => {}
             }
-            if label.reliable_success && !label.success {
+            if label.reliable_success == Some(true) && !label.success {
                 return Err(err("a failed rollout cannot be a reliable success".into()));
             }
         }

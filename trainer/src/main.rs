@@ -470,7 +470,7 @@ fn trace(args: &TraceArgs) -> CliResult {
         let reliable = labels
             .rollouts
             .iter()
-            .find(|l| l.reliable_success)
+            .find(|l| l.is_reliable())
             .map(|l| l.rollout);
         failed.chain(reliable).collect()
     } else {
@@ -512,7 +512,8 @@ fn trace(args: &TraceArgs) -> CliResult {
             "rollout {r}, task {task}, {}",
             match label.failure_onset_chunk {
                 Some(c) => format!("failed, onset chunk {c}"),
-                None if label.reliable_success => "reliable success".to_string(),
+                None if label.is_reliable() => "reliable success".to_string(),
+                None if !label.success => "failed, onset not labelled".to_string(),
                 None => "success (not reliable)".to_string(),
             }
         );
@@ -586,11 +587,12 @@ fn run(command: Command) -> CliResult {
             let data = load(&args.data)?;
             let prepared = prep::prepare(&data.rollouts, &data.labels, config.knn)?;
             eprintln!(
-                "prepared: {} H+ chunks, {} H- chunks ({} without a prototype), {} unreliable",
+                "prepared: {} H+ chunks, {} H- chunks ({} without a prototype), {} unreliable, {} failed rollouts without an onset (left out)",
                 prepared.plus.len(),
                 prepared.minus.len(),
                 prepared.minus_without_prototype,
-                prepared.unreliable
+                prepared.unreliable,
+                prepared.failures_without_onset
             );
             let outcome = train::train(
                 &TrainData {

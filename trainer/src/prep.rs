@@ -4,7 +4,9 @@
 //!
 //! - H+ = every chunk of a reliable success + the chunks of a failed rollout before its
 //!   onset chunk; H- = the onset chunk and every later chunk of a failed rollout.
-//!   Chunks of successes that are not reliable are in neither.
+//!   Chunks of successes that are not reliable (or undecided) are in neither, nor are the
+//!   chunks of a failure whose onset the annotator could not decide (counted in
+//!   [`Prepared::failures_without_onset`]).
 //! - A chunk's feature is its row mean, l2-normalised. The pool of a task holds the
 //!   features of its reliable-success chunks.
 //! - `s(h)` for `h` in H- is the coordinate-wise median of the `K_nn` exact nearest
@@ -30,6 +32,8 @@ pub struct Prepared {
     pub minus_without_prototype: usize,
     /// Chunks of successes that are not reliable (in neither set).
     pub unreliable: usize,
+    /// Failed rollouts without an onset label (their chunks are in neither set).
+    pub failures_without_onset: usize,
     /// Task of every rollout chunk (copied from its rollout).
     pub chunk_task: Vec<u32>,
     /// Per task, the normalised features of its reliable-success chunks (`d` each).
@@ -115,12 +119,17 @@ pub fn prepare(rollouts: &RolloutSet, labels: &Labels, knn: usize) -> Result<Pre
     let mut plus = Vec::new();
     let mut minus_all = Vec::new();
     let mut unreliable = 0;
+    let failures_without_onset = labels
+        .rollouts
+        .iter()
+        .filter(|l| l.is_failure_without_onset())
+        .count();
     let mut pools: std::collections::BTreeMap<u32, Vec<f32>> = Default::default();
     for (i, &task) in chunk_task.iter().enumerate() {
         let label = &labels.rollouts[rollouts.chunk_rollout[i]];
         let c = rollouts.chunk_index[i];
         match (label.success, label.failure_onset_chunk) {
-            (true, _) if label.reliable_success => {
+            (true, _) if label.is_reliable() => {
                 plus.push(i);
                 pools
                     .entry(task)
@@ -129,7 +138,8 @@ pub fn prepare(rollouts: &RolloutSet, labels: &Labels, knn: usize) -> Result<Pre
             }
             (true, _) => unreliable += 1,
             (false, Some(onset)) if c < onset => plus.push(i),
-            (false, _) => minus_all.push(i),
+            (false, Some(_)) => minus_all.push(i),
+            (false, None) => {}
         }
     }
     let mut minus = Vec::new();
@@ -151,6 +161,7 @@ pub fn prepare(rollouts: &RolloutSet, labels: &Labels, knn: usize) -> Result<Pre
         prototypes,
         minus_without_prototype: missing,
         unreliable,
+        failures_without_onset,
         chunk_task,
         pools,
     })

@@ -1,15 +1,18 @@
-//! `failpatch probe`: the paper's linear probe, which asks whether the frozen policy's
-//! chunk representation already separates nominal chunks from failure-associated ones.
+//! `failpatch probe`: the paper's linear probe, which asks whether a representation of
+//! the frozen policy already separates the chunks of a failed rollout before its failure
+//! onset from the onset chunk and those after it.
 //!
-//! - Examples: every chunk's [`prep::feature`](crate::prep::feature) (row mean,
-//!   l2-normalised). Class 0 (nominal) = H+ (chunks of reliable successes and chunks of
-//!   failed rollouts before their onset); class 1 (failure) = the onset chunk and every
-//!   later chunk of a failed rollout. The sets follow [`prep::prepare`](crate::prep::prepare)'s
-//!   rule but are computed here, without its prototype requirement: H- chunks of a task
-//!   without a reliable success stay in. Chunks of successes that are not reliable are in
-//!   neither class.
-//! - Split: rollouts that contribute a chunk are split 80/10/10 into train/val/test,
-//!   stratified by outcome, with a seeded shuffle ([`split_rollouts`]).
+//! - Examples: the chunks of failed rollouts with an onset label. Class 0 (nominal) = the
+//!   chunks before the onset; class 1 (failure) = the onset chunk and every later chunk.
+//!   Successes and failures without an onset label contribute nothing (counted in
+//!   [`ProbeReport::excluded_rollouts`]).
+//! - Representation: by default every chunk's [`prep::feature`](crate::prep::feature) (the
+//!   row mean of the action hidden states, l2-normalised); `--features FILE` runs the same
+//!   probe on any representation the user caches instead (visual features, predicted
+//!   actions, ...): a safetensors file with an F32 tensor `features` `[M, ...]`, one entry
+//!   per chunk of the rollouts file in its order, flattened per chunk ([`load_features`]).
+//! - Split: the contributing rollouts are split 80/10/10 into train/val/test, stratified
+//!   by outcome, with a seeded shuffle ([`split_rollouts`]).
 //! - Features are standardised with the training mean and (population) standard deviation.
 //! - L2-regularised logistic regression in scikit-learn's convention,
 //!   `min 0.5 ||w||^2 + C sum_i log(1 + exp(-y_i (w.x_i + b)))` with the intercept `b`
@@ -19,10 +22,11 @@
 //!   rule) and ROC-AUC (ties get average ranks), with 95 % percentile intervals from
 //!   bootstrap resamples of test rollouts (rollouts drawn with replacement, all their
 //!   chunks taken; resamples that lack a class are skipped and counted).
-//! - Shuffled-label control: the same pipeline with the training labels permuted,
-//!   evaluated on the true test labels. It centres on 0.5 across permutations; on
-//!   low-dimensional, strongly separated features a single permutation can still land
-//!   well away from it, because a random direction keeps a share of the class separation.
+//! - Shuffled-label control, repeated [`DEFAULT_SHUFFLES`] times (`--shuffles`): the same
+//!   pipeline with the training labels permuted (a new permutation each time), evaluated on
+//!   the true test labels; the report gives every repetition and their mean, min and max.
+//!   It centres on 0.5 across permutations; a single one can land well away from it on
+//!   low-dimensional, strongly separated features, which is why it is repeated.
 
 use crate::data::{DataError, Labels, RolloutSet};
 use crate::prep::feature;
@@ -38,6 +42,8 @@ pub const DEFAULT_BOOTSTRAP: usize = 1000;
 pub const NOMINAL: u8 = 0;
 /// Label of a failure-associated (H-) chunk.
 pub const FAILURE: u8 = 1;
+/// Default repetitions of the shuffled-label control.
+pub const DEFAULT_SHUFFLES: usize = 10;
 /// Newton iterations before giving up (the fit reports `converged: false`).
 pub const MAX_NEWTON_ITERATIONS: usize = 100;
 
@@ -68,9 +74,9 @@ pub enum ProbeError {
 /// The labelled examples of the probe.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ProbeData {
-    /// d.
+    /// Width of a feature.
     pub hidden_dim: usize,
-    /// `[n, d]` features, row-major.
+    /// `[n, width]` features, row-major.
     pub features: Vec<f64>,
     /// [`NOMINAL`] or [`FAILURE`] per example.
     pub labels: Vec<u8>,
@@ -92,12 +98,62 @@ impl ProbeData {
     }
 }
 
-/// The probe's examples from labelled rollouts (see the module docs for the classes).
-pub fn probe_data(rollouts: &RolloutSet, labels: &Labels) -> Result<ProbeData, ProbeError> {
+/// A representation cached per rollout chunk: `[M, width]` row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChunkFeatures {
+    /// Values per chunk.
+    pub width: usize,
+    /// `[M, width]`.
+    pub values: Vec<f32>,
+}
+
+/// Reads the F32 tensor `features` `[M, ...]` of a safetensors file (flattened per chunk).
+pub fn load_features(path: &std::path::Path) -> Result<ChunkFeatures, ProbeError> {
+    let bytes = crate::data::read(path)?;
+    let file = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| ProbeError::Config(format!("{}: {e}", path.display())))?;
+    let rank = file
+        .tensor("features")
+        .map_err(|_| {
+            ProbeError::Config(format!("{}: tensor `features` is missing", path.display()))
+        })?
+        .shape()
+        .len();
+    if rank < 2 {
+        return Err(ProbeError::Config(format!(
+            "{}: tensor `features` has rank {rank}, expected [M, ...] (one entry per chunk)",
+            path.display()
+        )));
+    }
+    let (shape, values) = crate::data::f32_tensor(path, &file, "features", rank)?;
+    Ok(ChunkFeatures {
+        width: shape[1..].iter().product(),
+        values,
+    })
+}
+
+/// The probe's examples from labelled rollouts (see the module docs for the classes), on
+/// `features` when given (one entry per rollout chunk), else on [`feature`] of the
+/// hidden states.
+pub fn probe_data(
+    rollouts: &RolloutSet,
+    labels: &Labels,
+    features: Option<&ChunkFeatures>,
+) -> Result<ProbeData, ProbeError> {
     labels.validate(rollouts)?;
     let d = rollouts.hidden_dim;
+    if let Some(f) = features {
+        if f.width == 0 || f.values.len() != rollouts.num_chunks() * f.width {
+            return Err(ProbeError::Config(format!(
+                "the features hold {} values of width {}, the rollouts file has {} chunks",
+                f.values.len(),
+                f.width,
+                rollouts.num_chunks()
+            )));
+        }
+    }
     let mut data = ProbeData {
-        hidden_dim: d,
+        hidden_dim: features.map_or(d, |f| f.width),
         features: Vec::new(),
         labels: Vec::new(),
         rollout: Vec::new(),
@@ -107,13 +163,20 @@ pub fn probe_data(rollouts: &RolloutSet, labels: &Labels) -> Result<ProbeData, P
         let r = rollouts.chunk_rollout[i];
         let label = &labels.rollouts[r];
         let class = match (label.success, label.failure_onset_chunk) {
-            (true, _) if label.reliable_success => NOMINAL,
-            (true, _) => continue,
             (false, Some(onset)) if rollouts.chunk_index[i] < onset => NOMINAL,
-            (false, _) => FAILURE,
+            (false, Some(_)) => FAILURE,
+            _ => continue,
         };
-        data.features
-            .extend(feature(rollouts.chunk(i), d).into_iter().map(f64::from));
+        match features {
+            Some(f) => data.features.extend(
+                f.values[i * f.width..(i + 1) * f.width]
+                    .iter()
+                    .map(|&v| v as f64),
+            ),
+            None => data
+                .features
+                .extend(feature(rollouts.chunk(i), d).into_iter().map(f64::from)),
+        }
         data.labels.push(class);
         data.rollout.push(r);
     }
@@ -621,10 +684,51 @@ pub struct ProbeReport {
     pub val_balanced_accuracy: Option<f64>,
     /// ROC-AUC on the validation split.
     pub val_roc_auc: Option<f64>,
-    /// The shuffled-label control's fit.
-    pub shuffled_fit: FitSummary,
-    /// The shuffled-label control on the test split (true labels).
-    pub shuffled_metrics: Evaluation,
+    /// The shuffled-label control, one entry per repetition (a new permutation each).
+    pub shuffled: Vec<ShuffledControl>,
+    /// Mean, min and max over the repetitions.
+    pub shuffled_summary: ShuffledSummary,
+}
+
+/// One repetition of the shuffled-label control.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct ShuffledControl {
+    /// The fit on permuted training labels.
+    pub fit: FitSummary,
+    /// On the test split (true labels).
+    pub metrics: Evaluation,
+}
+
+/// A metric over the shuffled-label repetitions.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Spread {
+    /// Mean.
+    pub mean: f64,
+    /// Smallest.
+    pub min: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Spread {
+    fn of(values: &[f64]) -> Self {
+        Self {
+            mean: values.iter().sum::<f64>() / values.len().max(1) as f64,
+            min: values.iter().copied().fold(f64::INFINITY, f64::min),
+            max: values.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        }
+    }
+}
+
+/// The shuffled-label control's test metrics over its repetitions.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct ShuffledSummary {
+    /// Repetitions.
+    pub repetitions: usize,
+    /// Balanced accuracy.
+    pub balanced_accuracy: Spread,
+    /// ROC-AUC.
+    pub roc_auc: Spread,
 }
 
 /// Settings of the probe.
@@ -636,6 +740,8 @@ pub struct ProbeConfig {
     pub seed: u64,
     /// Bootstrap resamples.
     pub bootstrap: usize,
+    /// Repetitions of the shuffled-label control (at least 1).
+    pub shuffles: usize,
 }
 
 impl Default for ProbeConfig {
@@ -644,6 +750,7 @@ impl Default for ProbeConfig {
             c: DEFAULT_C,
             seed: 0,
             bootstrap: DEFAULT_BOOTSTRAP,
+            shuffles: DEFAULT_SHUFFLES,
         }
     }
 }
@@ -726,13 +833,15 @@ fn evaluate(
     }
 }
 
-/// Runs the whole probe (see the module docs) on labelled rollouts.
+/// Runs the whole probe (see the module docs) on labelled rollouts, on `features` when
+/// given.
 pub fn run_probe(
     rollouts: &RolloutSet,
     labels: &Labels,
+    features: Option<&ChunkFeatures>,
     config: &ProbeConfig,
 ) -> Result<ProbeReport, ProbeError> {
-    let data = probe_data(rollouts, labels)?;
+    let data = probe_data(rollouts, labels, features)?;
     run_probe_on(&data, config)
 }
 
@@ -779,18 +888,25 @@ pub fn run_probe_on(data: &ProbeData, config: &ProbeConfig) -> Result<ProbeRepor
     let val_p = fit.probabilities(&x_val);
     let test_metrics = evaluate(&test_p, &y_test, &test_groups, &draws);
 
-    let mut shuffled_y = y_train.clone();
-    shuffle(
-        &mut shuffled_y,
-        &mut Rng::new(config.seed ^ 0x5348_5546_4C45_0002),
-    );
-    let shuffled = fit_logistic(&x_train, &shuffled_y, d, config.c)?;
-    let shuffled_metrics = evaluate(
-        &shuffled.probabilities(&x_test),
-        &y_test,
-        &test_groups,
-        &draws,
-    );
+    let mut permutations = Rng::new(config.seed ^ 0x5348_5546_4C45_0002);
+    let mut shuffled = Vec::with_capacity(config.shuffles.max(1));
+    for _ in 0..config.shuffles.max(1) {
+        let mut shuffled_y = y_train.clone();
+        shuffle(&mut shuffled_y, &mut permutations);
+        let fit = fit_logistic(&x_train, &shuffled_y, d, config.c)?;
+        shuffled.push(ShuffledControl {
+            fit: (&fit).into(),
+            metrics: evaluate(&fit.probabilities(&x_test), &y_test, &test_groups, &draws),
+        });
+    }
+    let spread = |f: &dyn Fn(&Evaluation) -> f64| {
+        Spread::of(&shuffled.iter().map(|s| f(&s.metrics)).collect::<Vec<_>>())
+    };
+    let shuffled_summary = ShuffledSummary {
+        repetitions: shuffled.len(),
+        balanced_accuracy: spread(&|e| e.balanced_accuracy.point),
+        roc_auc: spread(&|e| e.roc_auc.point),
+    };
 
     Ok(ProbeReport {
         hidden_dim: d,
@@ -806,8 +922,8 @@ pub fn run_probe_on(data: &ProbeData, config: &ProbeConfig) -> Result<ProbeRepor
         test_metrics,
         val_balanced_accuracy: balanced_accuracy(&val_p, &y_val, 0.5),
         val_roc_auc: roc_auc(&val_p, &y_val),
-        shuffled_fit: (&shuffled).into(),
-        shuffled_metrics,
+        shuffled,
+        shuffled_summary,
     })
 }
 
@@ -825,7 +941,7 @@ fn point(v: Option<f64>) -> String {
 /// The report as a small text table.
 pub fn format_report(r: &ProbeReport) -> String {
     let mut s = format!(
-        "linear probe: d = {}, C = {}, seed {}, {} bootstrap resamples of test rollouts ({} with both classes)\n",
+        "linear probe: feature width {}, C = {}, seed {}, {} bootstrap resamples of test rollouts ({} with both classes)\n",
         r.hidden_dim, r.c, r.seed, r.bootstrap, r.test_metrics.resamples_used
     );
     s += &format!(
@@ -840,7 +956,7 @@ pub fn format_report(r: &ProbeReport) -> String {
     }
     if r.excluded_rollouts > 0 {
         s += &format!(
-            "({} rollouts without a probe chunk: successes that are not reliable)\n",
+            "({} rollouts without a probe chunk: successes, and failures without an onset label)\n",
             r.excluded_rollouts
         );
     }
@@ -856,10 +972,12 @@ pub fn format_report(r: &ProbeReport) -> String {
             f.gradient_norm
         )
     };
+    let unconverged = r.shuffled.iter().filter(|c| !c.fit.converged).count();
     s += &format!(
-        "fit: {} | shuffled: {}\n",
+        "fit: {} | shuffled-label fits: {} of {} converged\n",
         fit(&r.fit),
-        fit(&r.shuffled_fit)
+        r.shuffled.len() - unconverged,
+        r.shuffled.len()
     );
     s += &format!("{:<24} {:<24} {:<24}\n", "", "balanced accuracy", "ROC-AUC");
     s += &format!(
@@ -874,12 +992,14 @@ pub fn format_report(r: &ProbeReport) -> String {
         point(r.val_balanced_accuracy),
         point(r.val_roc_auc)
     );
+    let spread = |v: &Spread| format!("{:.3} [{:.3}, {:.3}]", v.mean, v.min, v.max);
     s += &format!(
         "{:<24} {:<24} {:<24}\n",
-        "shuffled-label control",
-        with_interval(&r.shuffled_metrics.balanced_accuracy),
-        with_interval(&r.shuffled_metrics.roc_auc)
+        format!("shuffled-label x{}", r.shuffled_summary.repetitions),
+        spread(&r.shuffled_summary.balanced_accuracy),
+        spread(&r.shuffled_summary.roc_auc)
     );
+    s += "(shuffled-label control: mean [min, max] over the repetitions, each a new permutation of the training labels)\n";
     s
 }
 
@@ -901,6 +1021,14 @@ pub struct ProbeArgs {
     /// Inverse L2 regularisation strength (scikit-learn's C).
     #[arg(long, default_value_t = DEFAULT_C)]
     pub c: f64,
+    /// Repetitions of the shuffled-label control.
+    #[arg(long, default_value_t = DEFAULT_SHUFFLES)]
+    pub shuffles: usize,
+    /// Probe this representation instead of the pooled hidden states: a safetensors file
+    /// with an F32 tensor `features` [M, ...], one entry per chunk of --rollouts in order
+    /// (visual features, predicted actions, ...).
+    #[arg(long)]
+    pub features: Option<PathBuf>,
     /// Also write the report as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -910,13 +1038,16 @@ pub struct ProbeArgs {
 pub fn run(args: &ProbeArgs) -> Result<(), Box<dyn std::error::Error>> {
     let rollouts = RolloutSet::load(&args.rollouts)?;
     let labels = Labels::load(&args.labels)?;
+    let features = args.features.as_deref().map(load_features).transpose()?;
     let report = run_probe(
         &rollouts,
         &labels,
+        features.as_ref(),
         &ProbeConfig {
             c: args.c,
             seed: args.seed,
             bootstrap: args.bootstrap,
+            shuffles: args.shuffles,
         },
     )?;
     print!("{}", format_report(&report));

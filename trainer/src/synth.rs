@@ -259,7 +259,7 @@ impl SynthWorld {
                 labels.push(RolloutLabel {
                     rollout: r,
                     success: !failed,
-                    reliable_success: reliable,
+                    reliable_success: (!failed).then_some(reliable),
                     failure_onset_chunk: failed.then_some(onset),
                     confidence: 1.0,
                     failure_type: if failed {

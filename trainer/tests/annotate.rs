@@ -178,6 +178,29 @@ fn prepare_writes_a_labelled_contact_sheet_per_rollout() {
             "{user}"
         );
         assert!(user.contains("integer from 0 to 4"));
+        // The protocol's points, in our words.
+        for needle in [
+            "expert analyst of robot manipulation",
+            "ordered contact sheet",
+            "head-camera frame per chunk",
+            "0-based chunk index",
+            "task instruction and the terminal outcome",
+            "earliest chunk at which a visible",
+            "actionable mistake or wrong commitment",
+            "not the later moment at which it can no longer be undone",
+            "mark the first one",
+            "no failed or repeated grasp, no collision, no incorrect placement",
+            "no wrong object, no prolonged stall and no retry",
+            "jitter or hesitation that does not disrupt progress",
+            "set that field to null and say why in notes",
+        ] {
+            assert!(system.contains(needle), "system prompt lacks {needle:?}");
+        }
+        if SUCCESS[r] {
+            assert!(user.contains("failure_onset_chunk must be null; failure_type must be null"));
+        } else {
+            assert!(user.contains("reliable_success must be null"));
+        }
         if SUCCESS[r] {
             assert!(user.contains("Outcome (measured by the environment): SUCCESS"));
             assert!(
@@ -208,6 +231,7 @@ fn prepare_writes_a_labelled_contact_sheet_per_rollout() {
             4
         );
         assert_eq!(request["layout"]["columns"], 3);
+        assert_eq!(request["shown_chunks"], serde_json::json!([0, 1, 2, 3, 4]));
     }
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
@@ -259,11 +283,12 @@ fn resizing_and_layout() {
 fn good_answer(r: usize) -> serde_json::Value {
     match r {
         0 => {
-            serde_json::json!({"failure_onset_chunk": 2, "confidence": 0.8, "failure_type": "missed_grasp", "notes": "gripper closes beside the block", "reliable_success": false})
+            serde_json::json!({"failure_onset_chunk": 2, "confidence": 0.8, "failure_type": "missed_grasp", "notes": "gripper closes beside the block", "reliable_success": null})
         }
         1 => {
-            serde_json::json!({"failure_onset_chunk": null, "confidence": 0.9, "failure_type": "", "notes": "clean", "reliable_success": true})
+            serde_json::json!({"failure_onset_chunk": null, "confidence": 0.9, "failure_type": null, "notes": "clean", "reliable_success": true})
         }
+        // An older answer's `false` for a failure reads as null.
         _ => {
             serde_json::json!({"failure_onset_chunk": 0, "confidence": 1, "failure_type": "collision", "notes": "hits the bowl", "reliable_success": false})
         }
@@ -275,7 +300,7 @@ fn expected_labels() -> Labels {
         RolloutLabel {
             rollout: 0,
             success: false,
-            reliable_success: false,
+            reliable_success: None,
             failure_onset_chunk: Some(2),
             confidence: 0.8,
             failure_type: "missed_grasp".into(),
@@ -284,7 +309,7 @@ fn expected_labels() -> Labels {
         RolloutLabel {
             rollout: 1,
             success: true,
-            reliable_success: true,
+            reliable_success: Some(true),
             failure_onset_chunk: None,
             confidence: 0.9,
             failure_type: String::new(),
@@ -293,7 +318,7 @@ fn expected_labels() -> Labels {
         RolloutLabel {
             rollout: 2,
             success: false,
-            reliable_success: false,
+            reliable_success: None,
             failure_onset_chunk: Some(0),
             confidence: 1.0,
             failure_type: "collision".into(),
@@ -423,8 +448,22 @@ fn each_malformed_answer_fails_naming_the_rollout_and_field() {
     use serde_json::json;
     let cases: Vec<((usize, String), &[&str])> = vec![
         (
-            set(0, "failure_onset_chunk", json!(null)),
-            &["rollout 0", "`failure_onset_chunk`", "failed"],
+            {
+                let mut a = good_answer(0);
+                a["failure_onset_chunk"] = json!(null);
+                a["notes"] = json!(" ");
+                (0, a.to_string())
+            },
+            &["rollout 0", "`failure_onset_chunk` is null", "no reason"],
+        ),
+        (
+            {
+                let mut a = good_answer(1);
+                a["reliable_success"] = json!(null);
+                a["notes"] = json!("");
+                (1, a.to_string())
+            },
+            &["rollout 1", "`reliable_success` is null", "no reason"],
         ),
         (
             set(1, "failure_onset_chunk", json!(3)),
@@ -606,9 +645,22 @@ fn answer_validation_returns_typed_errors() {
             chunks: 5
         })
     );
+    // A failure the frames cannot place: null onset with its reason is kept.
+    let undecided = r#"{"failure_onset_chunk": null, "confidence": 0.3, "failure_type": null, "notes": "the gripper is occluded in every frame", "reliable_success": null}"#;
+    let answer = parse_answer(undecided, &failed).unwrap();
     assert_eq!(
-        parse_answer(&good.replace(": 4,", ": null,"), &failed),
-        Err(AnswerError::FailureWithoutOnset { rollout: 7 })
+        (answer.failure_onset_chunk, answer.reliable_success),
+        (None, None)
+    );
+    assert_eq!(
+        parse_answer(
+            &undecided.replace("the gripper is occluded in every frame", ""),
+            &failed
+        ),
+        Err(AnswerError::NullWithoutReason {
+            rollout: 7,
+            field: "failure_onset_chunk"
+        })
     );
     let success = RolloutInfo {
         success: true,
@@ -716,4 +768,36 @@ fn prepare_rejects_bad_episodes() {
     ]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("no episode"));
+}
+
+#[test]
+fn long_rollouts_show_evenly_spaced_chunks_labelled_with_their_index() {
+    use failpatch_trainer::annotate::{shown_chunks, user_prompt, DEFAULT_MAX_TILES};
+    assert_eq!(DEFAULT_MAX_TILES, 24);
+    assert_eq!(shown_chunks(24, 24), (0..24).collect::<Vec<_>>());
+    let shown = shown_chunks(47, 24);
+    assert_eq!(shown.len(), 24);
+    assert_eq!((shown[0], shown[1], shown[23]), (0, 2, 46));
+    assert!(shown.windows(2).all(|w| w[0] < w[1]));
+    let user = user_prompt("stack the cups", false, 47, &shown);
+    assert!(
+        user.contains("The rollout has 47 chunks (0 to 46); the image shows 24 of them"),
+        "{user}"
+    );
+    assert!(user.contains("integer from 0 to 46"));
+    // The sheet draws the chunk index, not the tile position.
+    let episode = Episode {
+        task: "t".into(),
+        success: false,
+        instruction: None,
+        chunks: 30,
+        height: 4,
+        width: 4,
+        frames: (0..30).flat_map(|c| vec![c as u8 * 8; 48]).collect(),
+    };
+    let shown = shown_chunks(30, 24);
+    let (layout, image) = annotate::contact_sheet(&episode, &shown, 8, 0);
+    assert_eq!((layout.chunks, layout.columns), (24, 5));
+    let (x, y) = layout.frame_origin(23);
+    assert_eq!(pixel(&image, layout.width(), x, y), [29 * 8; 3]);
 }

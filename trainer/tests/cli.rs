@@ -195,9 +195,25 @@ fn inconsistent_labels_are_a_clear_error() {
     let labels_path = dir.path().join("train/labels.json");
     let mut labels: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&labels_path).unwrap()).unwrap();
-    // Rollout 0 failed; drop its onset.
+    // Rollout 0 failed; without its onset it is kept, counted and left out of H+ and H-.
     assert_eq!(labels["rollouts"][0]["success"], false);
     labels["rollouts"][0]["failure_onset_chunk"] = serde_json::Value::Null;
+    std::fs::write(&labels_path, labels.to_string()).unwrap();
+    let mut cmd = trainer();
+    cmd.arg("train");
+    data_args(&mut cmd, dir.path());
+    cmd.arg("--out")
+        .arg(dir.path().join("run"))
+        .args(["--steps", "2", "--expert-dim", "4"]);
+    let out = cmd.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("1 failed rollouts without an onset (left out)"),
+        "{stderr}"
+    );
+    // An onset outside the rollout is an error naming the rollout and field.
+    labels["rollouts"][0]["failure_onset_chunk"] = serde_json::json!(99);
     std::fs::write(&labels_path, labels.to_string()).unwrap();
     let mut cmd = trainer();
     cmd.arg("train");

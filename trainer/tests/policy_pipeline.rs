@@ -263,7 +263,7 @@ fn cache_train_and_patch_on_the_test_policy() {
             .map(|r| RolloutLabel {
                 rollout: r,
                 success: r % 2 == 0,
-                reliable_success: r % 2 == 0,
+                reliable_success: (r % 2 == 0).then_some(true),
                 failure_onset_chunk: (r % 2 == 1).then_some(2),
                 confidence: 0.9,
                 failure_type: String::new(),

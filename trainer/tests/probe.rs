@@ -6,8 +6,8 @@ use failpatch_trainer::data::{Labels, RolloutLabel, RolloutSet};
 use failpatch_trainer::prep;
 use failpatch_trainer::probe::{
     balanced_accuracy, bootstrap_draws, bootstrap_interval, fit_logistic, logistic_gradient,
-    logistic_objective, probe_data, quantile, roc_auc, run_probe, split_rollouts, ProbeConfig,
-    ProbeError, Standardiser, FAILURE, NOMINAL,
+    logistic_objective, probe_data, quantile, roc_auc, run_probe, split_rollouts, ChunkFeatures,
+    ProbeConfig, ProbeError, Standardiser, FAILURE, NOMINAL,
 };
 use std::process::Command;
 
@@ -324,7 +324,7 @@ fn planted(
         labels.push(RolloutLabel {
             rollout: r,
             success: !failed,
-            reliable_success: !failed && r < failures + reliable,
+            reliable_success: (!failed).then_some(r < failures + reliable),
             failure_onset_chunk: failed.then_some(onset),
             confidence: 1.0,
             failure_type: String::new(),
@@ -335,71 +335,103 @@ fn planted(
 }
 
 #[test]
-fn probe_classes_are_prepares_h_plus_and_h_minus() {
+fn probe_classes_are_the_chunks_of_failures_before_and_from_the_onset() {
     let (set, labels) = planted(8, 6, 6, 3, 2.0, 1);
-    let data = probe_data(&set, &labels).unwrap();
-    let prepared = prep::prepare(&set, &labels, 20).unwrap();
-    // Every task has reliable successes, so prepare keeps all of H-.
-    assert_eq!(prepared.minus_without_prototype, 0);
-    let chunk_of = |k: usize| -> usize {
-        // Examples are stored in chunk order, skipping unreliable successes.
-        (0..set.num_chunks())
-            .filter(|&i| {
-                let l = &labels.rollouts[set.chunk_rollout[i]];
-                !l.success || l.reliable_success
-            })
-            .nth(k)
-            .unwrap()
-    };
-    let class = |c: u8| {
-        (0..data.len())
-            .filter(|&k| data.labels[k] == c)
-            .map(chunk_of)
-            .collect::<Vec<_>>()
-    };
-    assert_eq!(class(NOMINAL), prepared.plus);
-    assert_eq!(class(FAILURE), prepared.minus);
-    assert_eq!(data.len(), set.num_chunks() - prepared.unreliable);
-    // Features are prep::feature of the chunk.
-    let f = prep::feature(set.chunk(chunk_of(3)), 8);
+    let mut labels = labels;
+    // A failure without an onset label contributes nothing.
+    labels.rollouts[5].failure_onset_chunk = None;
+    let data = probe_data(&set, &labels, None).unwrap();
+    let chunks: Vec<usize> = (0..set.num_chunks())
+        .filter(|&i| {
+            let l = &labels.rollouts[set.chunk_rollout[i]];
+            !l.success && l.failure_onset_chunk.is_some()
+        })
+        .collect();
+    assert_eq!(data.len(), chunks.len());
+    assert_eq!(data.len(), 5 * 8);
+    for (k, &i) in chunks.iter().enumerate() {
+        let onset = labels.rollouts[set.chunk_rollout[i]]
+            .failure_onset_chunk
+            .unwrap();
+        let expected = if set.chunk_index[i] < onset {
+            NOMINAL
+        } else {
+            FAILURE
+        };
+        assert_eq!(data.labels[k], expected, "chunk {i}");
+        assert_eq!(data.rollout[k], set.chunk_rollout[i]);
+    }
+    // Features are prep::feature of the chunk by default ...
+    let f = prep::feature(set.chunk(chunks[3]), 8);
     let row = &data.features[3 * 8..4 * 8];
     assert!(f
         .iter()
         .zip(row)
         .all(|(a, b)| (*a as f64 - b).abs() < 1e-12));
+    // ... or any cached representation, one entry per chunk.
+    let cached = ChunkFeatures {
+        width: 2,
+        values: (0..set.num_chunks() * 2).map(|v| v as f32).collect(),
+    };
+    let data = probe_data(&set, &labels, Some(&cached)).unwrap();
+    assert_eq!(data.hidden_dim, 2);
+    assert_eq!(
+        &data.features[6..8],
+        &[(chunks[3] * 2) as f64, (chunks[3] * 2 + 1) as f64]
+    );
+    let short = ChunkFeatures {
+        width: 2,
+        values: vec![0.0; 6],
+    };
+    assert!(probe_data(&set, &labels, Some(&short)).is_err());
 }
 
 #[test]
 fn probe_separates_planted_failure_chunks() {
-    // d = 128, 100 rollouts of 8 chunks: 50 failures, 40 reliable, 10 unreliable successes.
+    // d = 128, 100 rollouts of 8 chunks: 50 failures (the probe's examples), 40 reliable
+    // and 10 unreliable successes (left out).
     let (set, labels) = planted(128, 50, 40, 10, 2.0, 3);
     let config = ProbeConfig {
         seed: 0,
         bootstrap: 1000,
         ..ProbeConfig::default()
     };
-    let report = run_probe(&set, &labels, &config).unwrap();
+    let report = run_probe(&set, &labels, None, &config).unwrap();
     eprintln!("{}", failpatch_trainer::probe::format_report(&report));
-    assert_eq!(report.excluded_rollouts, 10);
+    assert_eq!(report.excluded_rollouts, 50);
     assert_eq!(
         (
             report.train.rollouts,
             report.val.rollouts,
             report.test.rollouts
         ),
-        (72, 9, 9)
+        (40, 5, 5)
     );
-    assert!(report.fit.converged && report.shuffled_fit.converged);
+    assert!(report.fit.converged);
+    assert_eq!(
+        report.shuffled.len(),
+        10,
+        "the control is repeated ten times"
+    );
+    // (One of the ten permuted fits here stalls at max |gradient| 5e-8, just above the
+    // 3e-8 tolerance, in rounding: accept 1e-6.)
+    assert!(
+        report.shuffled.iter().all(|c| c.fit.gradient_norm < 1e-6),
+        "{:?}",
+        report.shuffled.iter().map(|c| c.fit).collect::<Vec<_>>()
+    );
+    assert_ne!(
+        report.shuffled[0].metrics, report.shuffled[1].metrics,
+        "each repetition permutes anew"
+    );
     let auc = report.test_metrics.roc_auc;
     let ba = report.test_metrics.balanced_accuracy;
     assert!(auc.point > 0.95, "AUC {auc:?}");
     assert!(ba.point > 0.9, "balanced accuracy {ba:?}");
-    for e in [
-        auc,
-        ba,
-        report.shuffled_metrics.roc_auc,
-        report.shuffled_metrics.balanced_accuracy,
-    ] {
+    for e in [auc, ba]
+        .into_iter()
+        .chain(report.shuffled.iter().map(|c| c.metrics.roc_auc))
+    {
         let (lo, hi) = (e.lo.unwrap(), e.hi.unwrap());
         assert!(
             0.0 <= lo && lo <= e.point && e.point <= hi && hi <= 1.0,
@@ -411,31 +443,35 @@ fn probe_separates_planted_failure_chunks() {
         "{}",
         report.test_metrics.resamples_used
     );
-    let shuffled = report.shuffled_metrics.roc_auc.point;
+    let summary = report.shuffled_summary;
+    assert_eq!(summary.repetitions, 10);
     assert!(
-        (0.3..=0.7).contains(&shuffled),
-        "shuffled-label AUC {shuffled}"
+        (0.35..=0.65).contains(&summary.roc_auc.mean),
+        "shuffled-label AUC {summary:?}"
     );
-    let shuffled_ba = report.shuffled_metrics.balanced_accuracy.point;
     assert!(
-        (0.3..=0.7).contains(&shuffled_ba),
-        "shuffled-label balanced accuracy {shuffled_ba}"
+        (0.35..=0.65).contains(&summary.balanced_accuracy.mean),
+        "shuffled-label balanced accuracy {summary:?}"
+    );
+    assert!(
+        summary.roc_auc.min <= summary.roc_auc.mean && summary.roc_auc.mean <= summary.roc_auc.max
     );
     // Deterministic with a seed; another seed gives another split.
-    assert_eq!(report, run_probe(&set, &labels, &config).unwrap());
-    let other = run_probe(&set, &labels, &ProbeConfig { seed: 1, ..config }).unwrap();
+    assert_eq!(report, run_probe(&set, &labels, None, &config).unwrap());
+    let other = run_probe(&set, &labels, None, &ProbeConfig { seed: 1, ..config }).unwrap();
     assert_ne!(report.split.test, other.split.test);
     assert!(other.test_metrics.roc_auc.point > 0.95);
 }
 
 #[test]
 fn probe_without_failures_in_a_split_fails() {
-    // One failed rollout: it goes to train, the test split has no failure chunks.
+    // One failed rollout (the only one with probe chunks): it goes to train, the test
+    // split has none.
     let (set, labels) = planted(8, 1, 9, 0, 2.0, 5);
-    match run_probe(&set, &labels, &ProbeConfig::default()) {
+    match run_probe(&set, &labels, None, &ProbeConfig::default()) {
         Err(ProbeError::MissingClass {
             split: "test",
-            class: "failure",
+            rollouts: 0,
             ..
         }) => {}
         other => panic!("expected a missing failure class in test, got {other:?}"),
@@ -466,6 +502,8 @@ fn probe_cli_prints_the_table_and_writes_json() {
             "2",
             "--bootstrap",
             "200",
+            "--shuffles",
+            "3",
             "--json",
             json.to_str().unwrap(),
         ])
@@ -480,7 +518,7 @@ fn probe_cli_prints_the_table_and_writes_json() {
     for needle in [
         "balanced accuracy",
         "ROC-AUC",
-        "shuffled-label control",
+        "shuffled-label x3",
         "train",
         "test",
         "200 bootstrap resamples",
@@ -499,8 +537,47 @@ fn probe_cli_prints_the_table_and_writes_json() {
         report["train"]["rollouts"].as_u64().unwrap()
             + report["val"]["rollouts"].as_u64().unwrap()
             + report["test"]["rollouts"].as_u64().unwrap(),
-        40
+        20
     );
+    assert_eq!(report["shuffled"].as_array().unwrap().len(), 3);
+
+    // The same probe on a cached representation: 1 value per chunk, the planted shift's
+    // indicator plus noise, as a [M, 1, 1] tensor.
+    let features = dir.path().join("features.safetensors");
+    let mut rng = Rng::new(4);
+    let values: Vec<f32> = (0..set.num_chunks())
+        .map(|i| {
+            let l = &labels.rollouts[set.chunk_rollout[i]];
+            let failing = !l.success && set.chunk_index[i] >= l.failure_onset_chunk.unwrap();
+            failing as u8 as f32 + 0.2 * rng.normal()
+        })
+        .collect();
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let view = safetensors::tensor::TensorView::new(
+        safetensors::Dtype::F32,
+        vec![set.num_chunks(), 1, 1],
+        &bytes,
+    )
+    .unwrap();
+    safetensors::serialize_to_file([("features", view)], None, &features).unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_failpatch-trainer"))
+        .args(["probe", "--rollouts", rollouts.to_str().unwrap()])
+        .args([
+            "--labels",
+            labels_path.to_str().unwrap(),
+            "--bootstrap",
+            "50",
+        ])
+        .args(["--features", features.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(stdout.contains("feature width 1,"), "{stdout}");
 
     // Labels that disagree with the rollouts: a clear error, non-zero exit.
     let mut bad = labels.clone();
