@@ -4,7 +4,9 @@
 //! success prototypes ([`prep`]) -> the objective ([`loss`]) on the candle model
 //! ([`model`]) in the training loop ([`train`]) -> a contract-1 REB file the runtime loads.
 //! [`synth`] generates a benchmark with a planted failure region and correction, and
-//! [`eval`] measures what a trained REB does on it through the runtime's own patcher.
+//! [`eval`] measures what a trained REB does on it through the runtime's own patcher;
+//! [`sim`] is the closed-loop benchmark (`failpatch synth-bench`): success rates over
+//! seeded episodes for the base policy and every ablation.
 
 pub mod annotate;
 pub mod cache;
@@ -15,5 +17,6 @@ pub mod model;
 pub mod plot;
 pub mod prep;
 pub mod probe;
+pub mod sim;
 pub mod synth;
 pub mod train;

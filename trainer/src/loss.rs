@@ -27,6 +27,9 @@
 //! - `L_T = sum_{k>=1} q_k ||dh_k||^2` on H-;
 //! - total `L_expert + lambda_rd L_router_demo + lambda_P L_P + lambda_R L_R + lambda_T L_T`.
 //!
+//! No-Null ablation ([`TrainableReb::null_route`] false): the Null logit is a masked
+//! constant, `q_0 = 0` in both router targets and Preserve is `sum_k p_k ||dh_k||^2` alone.
+//!
 //! Warm-up (the first 5k of 30k steps, [`StepSchedule::demo_null_target`] false): only the
 //! demo router target leaves Null out (`q_0 = 0`, the target is `w` over the experts).
 //! Preserve (with `-log p_0`), Redirect (with its Null target) and Trust are unchanged from
@@ -231,7 +234,7 @@ pub fn demo_terms(
         .zip(&w)
         .map(|((l, l0), w)| {
             let best_expert = l.iter().copied().fold(f64::INFINITY, f64::min);
-            let q0 = if schedule.demo_null_target && best_expert >= l0[0] {
+            let q0 = if schedule.demo_null_target && model.null_route && best_expert >= l0[0] {
                 1.0
             } else {
                 0.0
@@ -293,6 +296,10 @@ pub fn preserve_term(
     let k = model.shape.experts;
     let p_experts = routed.probs.narrow(1, 1, k)?;
     let size = (p_experts * &routed.residual_sq)?.sum(1)?;
+    if !model.null_route {
+        // No Null route: only the residual-size part is left.
+        return Ok(size.mean(0)?);
+    }
     let per_chunk = (size - routed.log_probs.narrow(1, 0, 1)?.squeeze(1)?)?;
     Ok(per_chunk.mean(0)?)
 }
@@ -330,7 +337,7 @@ pub fn redirect_trust_terms(
         .map(|a| {
             let best = a.iter().copied().fold(f64::NEG_INFINITY, f64::max);
             let mut q = vec![0.0; k + 1];
-            if best <= weights.null_margin {
+            if model.null_route && best <= weights.null_margin {
                 q[0] = 1.0;
             } else {
                 let scaled: Vec<f64> = a.iter().map(|v| v / weights.temperature).collect();

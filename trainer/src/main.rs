@@ -7,6 +7,7 @@ use failpatch_trainer::data::{DemoSet, FrozenProjection, Labels, RolloutSet};
 use failpatch_trainer::eval::{self, EvalReport};
 use failpatch_trainer::loss::LossWeights;
 use failpatch_trainer::prep;
+use failpatch_trainer::sim::SimConfig;
 use failpatch_trainer::synth::{self, SynthConfig, SynthWorld};
 use failpatch_trainer::train::{self, BatchSplit, LrSchedule, Objective, TrainConfig, TrainData};
 use std::path::{Path, PathBuf};
@@ -31,7 +32,7 @@ enum Command {
     Evaluate(EvalArgs),
     /// Write the synthetic benchmark (planted failure region and correction).
     Synth(SynthArgs),
-    /// Synthetic benchmark end to end: generate, train each objective, evaluate on the held-out split.
+    /// Closed-loop synthetic benchmark: generate, train every ablation, success rate over seeded episodes (and held-out metrics).
     SynthBench(SynthBenchArgs),
     /// Run the frozen policy over raw episodes once and store the hidden states.
     Cache(CacheArgs),
@@ -65,9 +66,17 @@ impl From<LrScheduleArg> for LrSchedule {
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum ObjectiveArg {
+    /// L_expert + L_router_demo.
     DemoOnly,
+    /// Demo + Preserve.
     Preserve,
+    /// Demo + Redirect.
     Redirect,
+    /// Demo + Trust.
+    Trust,
+    /// Demo + Preserve + Redirect.
+    PreserveRedirect,
+    /// Demo + Preserve + Redirect + Trust.
     Full,
 }
 
@@ -77,6 +86,8 @@ impl From<ObjectiveArg> for Objective {
             ObjectiveArg::DemoOnly => Objective::DemoOnly,
             ObjectiveArg::Preserve => Objective::Preserve,
             ObjectiveArg::Redirect => Objective::Redirect,
+            ObjectiveArg::Trust => Objective::Trust,
+            ObjectiveArg::PreserveRedirect => Objective::PreserveRedirect,
             ObjectiveArg::Full => Objective::Full,
         }
     }
@@ -169,9 +180,15 @@ struct Hyper {
     /// Floor of the probabilities whose logs are taken.
     #[arg(long, default_value_t = 1e-6)]
     prob_floor: f64,
-    /// Which terms are on (the ablation ladder).
+    /// Which terms are on (the ablation ladder). The other ablations are flags: a
+    /// parameter-matched single expert is `--experts 1 --expert-dim 5632` (8 x 704),
+    /// no-Null is `--no-null`, manual-onset labels are `--labels manual.json`.
     #[arg(long, value_enum, default_value = "full")]
     objective: ObjectiveArg,
+    /// No Null route, in training and at inference (the saved Null bias is -1e4, so the
+    /// runtime's Top-1 never picks it).
+    #[arg(long)]
+    no_null: bool,
     /// Seed of the initial weights and the sampling (the paper: 42).
     #[arg(long, default_value_t = 42)]
     seed: u64,
@@ -214,6 +231,7 @@ impl Hyper {
                 prob_floor: self.prob_floor,
             },
             objective: self.objective.into(),
+            null_route: !self.no_null,
             seed: self.seed,
             checkpoint_every: self.checkpoint_every,
             log_every: self.log_every,
@@ -318,14 +336,87 @@ impl SynthArgs {
     }
 }
 
+/// The closed-loop world of `synth-bench` (see `failpatch_trainer::sim`).
+#[derive(Args, Clone)]
+struct SimArgs {
+    /// Output directory (the data, one run directory per ablation, synth_bench.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Tasks.
+    #[arg(long, default_value_t = 2)]
+    tasks: usize,
+    /// d.
+    #[arg(long, default_value_t = 16)]
+    hidden_dim: usize,
+    /// H.
+    #[arg(long, default_value_t = 4)]
+    horizon: usize,
+    /// A (also the width of the state).
+    #[arg(long, default_value_t = 4)]
+    action_dim: usize,
+    /// Demonstration episodes per task.
+    #[arg(long, default_value_t = 24)]
+    demos_per_task: usize,
+    /// Fraction of demonstration episodes that pass through the failure region (near 0:
+    /// demonstrations rarely show the failure states).
+    #[arg(long, default_value_t = 0.05)]
+    demo_failure_fraction: f64,
+    /// Deployment rollouts of the frozen policy per task (the H+ / H- data).
+    #[arg(long, default_value_t = 32)]
+    rollouts_per_task: usize,
+    /// Chunks per episode.
+    #[arg(long, default_value_t = 12)]
+    chunks_per_rollout: usize,
+    /// α, the action-relevant failure shift.
+    #[arg(long, default_value_t = 1.0)]
+    shift: f32,
+    /// β, the visible symptom of a commitment (invisible to the actions).
+    #[arg(long, default_value_t = 1.0)]
+    symptom: f32,
+    /// Largest onset error of the annotator labels, in chunks (manual-onset trains on exact onsets).
+    #[arg(long, default_value_t = 1)]
+    onset_jitter: usize,
+    /// Seed of the world and its data.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl SimArgs {
+    fn config(&self) -> SimConfig {
+        SimConfig {
+            tasks: self.tasks,
+            hidden_dim: self.hidden_dim,
+            horizon: self.horizon,
+            action_dim: self.action_dim,
+            demo_episodes_per_task: self.demos_per_task,
+            demo_failure_fraction: self.demo_failure_fraction,
+            rollouts_per_task: self.rollouts_per_task,
+            chunks: self.chunks_per_rollout,
+            shift: self.shift,
+            symptom: self.symptom,
+            onset_jitter: self.onset_jitter,
+            seed: self.seed,
+            ..SimConfig::default()
+        }
+    }
+}
+
 #[derive(Args)]
 struct SynthBenchArgs {
     #[command(flatten)]
-    synth: SynthArgs,
-    /// Which objective to train ("all": the four ablations in turn).
+    sim: SimArgs,
+    /// Which ablation to train ("all": every one in turn): demo-only, preserve, redirect,
+    /// trust, preserve-redirect, full, single-expert (one expert of K x d_e), no-null,
+    /// manual-onset (exact onsets instead of the annotator's).
     #[arg(long, default_value = "all")]
     ablation: String,
-    /// Optimiser steps per objective.
+    /// Closed-loop episodes per policy (the same seeded episodes for each).
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of the closed-loop episodes.
+    #[arg(long, default_value_t = 1)]
+    episode_seed: u64,
+    /// Optimiser steps per ablation.
     #[arg(long, default_value_t = 1500)]
     steps: usize,
     /// Warm-up steps with Null left out of the demo router target (1/6 of the run, as 5k of 30k).
@@ -343,13 +434,26 @@ struct SynthBenchArgs {
     /// K.
     #[arg(long, default_value_t = 8)]
     experts: usize,
-    /// d_e.
+    /// d_e (single-expert uses K x d_e).
     #[arg(long, default_value_t = 32)]
     expert_dim: usize,
     /// Training seed.
     #[arg(long, default_value_t = 0)]
     train_seed: u64,
 }
+
+/// The ablations of `synth-bench`, in order.
+const ABLATIONS: [&str; 9] = [
+    "demo-only",
+    "preserve",
+    "redirect",
+    "trust",
+    "preserve-redirect",
+    "full",
+    "single-expert",
+    "no-null",
+    "manual-onset",
+];
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum EpisodeKindArg {
@@ -673,19 +777,20 @@ fn write_json(path: &Path, value: &serde_json::Value) -> CliResult {
 }
 
 fn synth_bench(args: &SynthBenchArgs) -> CliResult {
-    let objectives: Vec<Objective> = match args.ablation.as_str() {
-        "all" => Objective::ALL.to_vec(),
-        name => vec![Objective::ALL
-            .into_iter()
-            .find(|o| o.name() == name)
-            .ok_or_else(|| {
-                format!("--ablation {name}: expected demo-only, preserve, redirect, full or all")
-            })?],
+    use failpatch_trainer::sim::{self, ClosedLoopReport};
+    let chosen: Vec<&str> = match args.ablation.as_str() {
+        "all" => ABLATIONS.to_vec(),
+        name => vec![*ABLATIONS.iter().find(|a| **a == name).ok_or_else(|| {
+            format!(
+                "--ablation {name}: expected one of {} or all",
+                ABLATIONS.join(", ")
+            )
+        })?],
     };
-    let world = SynthWorld::new(args.synth.config());
-    world.write(&args.synth.out)?;
-    let (train_split, test_split) = (world.split(0), world.split(1));
-    let config = TrainConfig {
+    let world = sim::SimWorld::new(args.sim.config());
+    world.write(&args.sim.out)?;
+    let (train_split, test_split) = (world.data(0), world.data(1));
+    let base_config = TrainConfig {
         experts: args.experts,
         expert_dim: args.expert_dim,
         steps: args.steps,
@@ -698,38 +803,90 @@ fn synth_bench(args: &SynthBenchArgs) -> CliResult {
         log_every: 10,
         ..TrainConfig::default()
     };
-    let prepared = prep::prepare(&train_split.rollouts, &train_split.labels, config.knn)?;
-    let test_prepared = prep::prepare(&test_split.rollouts, &test_split.labels, config.knn)?;
+    let knn = base_config.knn;
+    let annotated = prep::prepare(&train_split.rollouts, &train_split.annotator_labels, knn)?;
+    let manual = prep::prepare(&train_split.rollouts, &train_split.labels, knn)?;
+    let test_prepared = prep::prepare(&test_split.rollouts, &test_split.labels, knn)?;
+    let region_demos = train_split
+        .demo_failure_region
+        .iter()
+        .filter(|&&b| b)
+        .count();
+    eprintln!(
+        "training data: {} demo chunks ({region_demos} in the failure region), {} rollouts ({} failed), {} H+ / {} H- chunks (annotator labels)",
+        train_split.demos.len(),
+        train_split.rollouts.num_rollouts(),
+        train_split.rollouts.rollout_success.iter().filter(|&&s| !s).count(),
+        annotated.plus.len(),
+        annotated.minus.len()
+    );
+    let base = sim::evaluate_closed_loop(&world, None, args.episodes, args.episode_seed)?;
     let mut results = serde_json::Map::new();
-    for objective in objectives {
-        let dir = args.synth.out.join(format!("run-{}", objective.name()));
-        let config = TrainConfig {
-            objective,
-            ..config.clone()
-        };
+    results.insert("base".into(), serde_json::to_value(&base)?);
+    let mut table: Vec<(String, ClosedLoopReport)> = vec![("base".into(), base)];
+    for name in chosen {
+        let dir = args.sim.out.join(format!("run-{name}"));
+        let mut config = base_config.clone();
+        let mut prepared = &annotated;
+        match name {
+            "single-expert" => {
+                config.experts = 1;
+                config.expert_dim = args.experts * args.expert_dim;
+            }
+            "no-null" => config.null_route = false,
+            "manual-onset" => prepared = &manual,
+            objective => {
+                config.objective =
+                    Objective::from_name(objective).expect("ABLATIONS names an objective here")
+            }
+        }
         train::train(
             &TrainData {
                 demos: &train_split.demos,
                 rollouts: &train_split.rollouts,
-                prepared: &prepared,
+                prepared,
                 projection: &world.projection,
             },
             &config,
             &Device::Cpu,
             Some(&dir),
         )?;
+        let reb = dir.join("reb.safetensors");
         let report = eval::evaluate(
-            &dir.join("reb.safetensors"),
+            &reb,
             &world.projection,
             &test_split.demos,
             &test_split.rollouts,
             &test_prepared,
             Some(&test_split.demo_failure_region),
         )?;
-        print_report(objective.name(), &report);
-        results.insert(objective.name().to_string(), serde_json::to_value(&report)?);
+        print_report(name, &report);
+        let closed =
+            sim::evaluate_closed_loop(&world, Some(&reb), args.episodes, args.episode_seed)?;
+        let mut value = serde_json::to_value(&report)?;
+        value["closed_loop"] = serde_json::to_value(&closed)?;
+        results.insert(name.to_string(), value);
+        table.push((name.to_string(), closed));
     }
-    let path = args.synth.out.join("synth_bench.json");
+    println!(
+        "closed loop, {} seeded episodes per policy (same starts and noise for each):",
+        args.episodes
+    );
+    println!(
+        "{:<18} {:>8} {:>16} {:>16} {:>14} {:>16}",
+        "policy", "success", "committed: ok", "clear: ok", "nominal patch", "committed patch"
+    );
+    for (name, r) in &table {
+        println!(
+            "{name:<18} {:>8.2} {:>16} {:>16} {:>14.3} {:>16.3}",
+            r.success_rate,
+            format!("{}/{}", r.committed_successes, r.committed),
+            format!("{}/{}", r.uncommitted_successes, r.uncommitted),
+            r.nominal_intervention_rate,
+            r.committed_expert_rate
+        );
+    }
+    let path = args.sim.out.join("synth_bench.json");
     write_json(&path, &serde_json::Value::Object(results))?;
     println!("{}", path.display());
     Ok(())

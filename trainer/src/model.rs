@@ -12,6 +12,10 @@ use failpatch::reb::Rng;
 use std::collections::HashMap;
 use std::path::Path;
 
+/// Null-route bias written into the REB of a run without the Null route (its weight row is
+/// written as zeros): `p_0 = exp(-1e4 - max)` is 0 in f32, so Top-1 never picks route 0.
+pub const NO_NULL_BIAS: f32 = -1.0e4;
+
 /// Standard deviation of the router projection's initial weights.
 pub const ROUTER_INIT_STD: f32 = 0.02;
 
@@ -76,6 +80,8 @@ pub struct TrainableReb {
     pub layer_norm_eps: f64,
     /// Residual scale s.
     pub residual_scale: f64,
+    /// Whether the Null route is on (see [`crate::train::TrainConfig::null_route`]).
+    pub null_route: bool,
     device: Device,
 }
 
@@ -197,6 +203,7 @@ impl TrainableReb {
             projection: projection.clone(),
             layer_norm_eps,
             residual_scale,
+            null_route: true,
             device: device.clone(),
         })
     }
@@ -229,9 +236,19 @@ impl TrainableReb {
         let normed = normed
             .broadcast_mul(self.norm_weight.as_tensor())?
             .broadcast_add(self.norm_bias.as_tensor())?;
-        Ok(normed
+        let logits = normed
             .matmul(&self.router_weight.as_tensor().t()?)?
-            .broadcast_add(self.router_bias.as_tensor())?)
+            .broadcast_add(self.router_bias.as_tensor())?;
+        if self.null_route {
+            return Ok(logits);
+        }
+        // No Null route: its logit is a constant NO_NULL_BIAS (no gradient reaches row 0).
+        let b = logits.dim(0)?;
+        let null = Tensor::full(NO_NULL_BIAS, (b, 1), &self.device)?;
+        Ok(Tensor::cat(
+            &[null, logits.narrow(1, 1, self.shape.experts)?],
+            1,
+        )?)
     }
 
     /// The scaled residuals `s * dZ_k` `[B, H, d]` of every expert k = 1..=K, applied to
@@ -275,6 +292,12 @@ impl TrainableReb {
             experts: k,
             action_dim: a,
         } = self.shape;
+        let (mut router_weight, mut router_bias) =
+            (values(&self.router_weight)?, values(&self.router_bias)?);
+        if !self.null_route {
+            router_weight[..d].iter_mut().for_each(|w| *w = 0.0);
+            router_bias[0] = NO_NULL_BIAS;
+        }
         let mut owned: Vec<(String, Vec<usize>, Vec<f32>)> = vec![
             (
                 "router.norm.weight".into(),
@@ -282,16 +305,8 @@ impl TrainableReb {
                 values(&self.norm_weight)?,
             ),
             ("router.norm.bias".into(), vec![d], values(&self.norm_bias)?),
-            (
-                "router.proj.weight".into(),
-                vec![k + 1, d],
-                values(&self.router_weight)?,
-            ),
-            (
-                "router.proj.bias".into(),
-                vec![k + 1],
-                values(&self.router_bias)?,
-            ),
+            ("router.proj.weight".into(), vec![k + 1, d], router_weight),
+            ("router.proj.bias".into(), vec![k + 1], router_bias),
         ];
         for (i, e) in self.experts.iter().enumerate() {
             let r = i + 1;

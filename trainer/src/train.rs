@@ -27,23 +27,35 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Which terms of the objective are on (the paper's ablation ladder).
+/// Which terms of the objective are on (the paper's ablation ladder): the demo branch
+/// (`L_expert + lambda_rd L_router_demo`) always, plus the named terms.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Objective {
-    /// Demonstrations only: `L_expert + lambda_rd L_router_demo`.
+    /// Demonstrations only.
     DemoOnly,
     /// Demo + Preserve.
     Preserve,
-    /// Demo + Preserve + Redirect.
+    /// Demo + Redirect.
     Redirect,
+    /// Demo + Trust.
+    Trust,
+    /// Demo + Preserve + Redirect.
+    PreserveRedirect,
     /// Demo + Preserve + Redirect + Trust (the full objective).
     Full,
 }
 
 impl Objective {
     /// Every objective, in ablation order.
-    pub const ALL: [Objective; 4] = [Self::DemoOnly, Self::Preserve, Self::Redirect, Self::Full];
+    pub const ALL: [Objective; 6] = [
+        Self::DemoOnly,
+        Self::Preserve,
+        Self::Redirect,
+        Self::Trust,
+        Self::PreserveRedirect,
+        Self::Full,
+    ];
 
     /// The CLI name.
     pub fn name(self) -> &'static str {
@@ -51,19 +63,39 @@ impl Objective {
             Self::DemoOnly => "demo-only",
             Self::Preserve => "preserve",
             Self::Redirect => "redirect",
+            Self::Trust => "trust",
+            Self::PreserveRedirect => "preserve-redirect",
             Self::Full => "full",
+        }
+    }
+
+    /// The objective of a CLI name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|o| o.name() == name)
+    }
+
+    /// Whether Preserve, Redirect and Trust are on.
+    pub fn terms(self) -> [bool; 3] {
+        match self {
+            Self::DemoOnly => [false, false, false],
+            Self::Preserve => [true, false, false],
+            Self::Redirect => [false, true, false],
+            Self::Trust => [false, false, true],
+            Self::PreserveRedirect => [true, true, false],
+            Self::Full => [true, true, true],
         }
     }
 
     /// `weights` with the terms this objective leaves out set to 0.
     pub fn apply(self, mut weights: LossWeights) -> LossWeights {
-        if self == Self::DemoOnly {
+        let [preserve, redirect, trust] = self.terms();
+        if !preserve {
             weights.lambda_p = 0.0;
         }
-        if matches!(self, Self::DemoOnly | Self::Preserve) {
+        if !redirect {
             weights.lambda_r = 0.0;
         }
-        if self != Self::Full {
+        if !trust {
             weights.lambda_t = 0.0;
         }
         weights
@@ -220,6 +252,12 @@ pub struct TrainConfig {
     pub weights: LossWeights,
     /// Which terms are on.
     pub objective: Objective,
+    /// Whether the router has the Null route. Off (the no-Null ablation): the Null logit is
+    /// masked in training (no Null target anywhere, no `-log p_0` in Preserve) and the saved
+    /// REB's Null bias is [`crate::model::NO_NULL_BIAS`], so the runtime's Top-1 never
+    /// picks it.
+    #[serde(default = "default_true")]
+    pub null_route: bool,
     /// Seed of the initial weights and the batch sampling.
     pub seed: u64,
     /// Checkpoint period in steps (0: none).
@@ -248,6 +286,7 @@ impl Default for TrainConfig {
             knn: crate::prep::DEFAULT_KNN,
             weights: LossWeights::default(),
             objective: Objective::Full,
+            null_route: true,
             seed: 42,
             checkpoint_every: 5_000,
             log_every: 50,
@@ -286,6 +325,10 @@ impl TrainConfig {
             }
         }
     }
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// Why training failed.
@@ -433,7 +476,8 @@ pub fn train(
         experts: config.experts,
         action_dim: a,
     };
-    let model = TrainableReb::new(shape, data.projection, config.seed, device)?;
+    let mut model = TrainableReb::new(shape, data.projection, config.seed, device)?;
+    model.null_route = config.null_route;
     let mut opt = AdamW::new(
         model.vars(),
         ParamsAdamW {

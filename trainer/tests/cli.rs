@@ -164,6 +164,8 @@ fn failpatch_forwards_training_commands_to_the_trainer() {
             "8",
             "--expert-dim",
             "8",
+            "--episodes",
+            "6",
             "--out",
         ])
         .arg(dir.path())
@@ -171,6 +173,10 @@ fn failpatch_forwards_training_commands_to_the_trainer() {
         .unwrap();
     let stdout = ok(out);
     assert!(stdout.contains("demo-only:"), "{stdout}");
+    assert!(
+        stdout.contains("closed loop, 6 seeded episodes"),
+        "{stdout}"
+    );
     let results: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("synth_bench.json")).unwrap())
             .unwrap();
@@ -179,6 +185,8 @@ fn failpatch_forwards_training_commands_to_the_trainer() {
         "{results}"
     );
     assert!(results.get("full").is_none());
+    assert_eq!(results["base"]["episodes"], 6);
+    assert_eq!(results["demo-only"]["closed_loop"]["episodes"], 6);
 
     let out = Command::new(failpatch())
         .arg("no-such-command")

@@ -118,3 +118,28 @@ fn global_batch_split_over_the_branches() {
         assert!(bad.parse::<BatchSplit>().is_err(), "{bad:?}");
     }
 }
+
+#[test]
+fn the_ablation_ladder_turns_terms_off() {
+    use failpatch_trainer::loss::LossWeights;
+    use failpatch_trainer::train::Objective;
+    let w = LossWeights::default();
+    let on = |o: Objective| {
+        let a = o.apply(w);
+        [a.lambda_p != 0.0, a.lambda_r != 0.0, a.lambda_t != 0.0]
+    };
+    assert_eq!(on(Objective::DemoOnly), [false, false, false]);
+    assert_eq!(on(Objective::Preserve), [true, false, false]);
+    assert_eq!(on(Objective::Redirect), [false, true, false]);
+    assert_eq!(on(Objective::Trust), [false, false, true]);
+    assert_eq!(on(Objective::PreserveRedirect), [true, true, false]);
+    assert_eq!(on(Objective::Full), [true, true, true]);
+    for o in Objective::ALL {
+        assert_eq!(Objective::from_name(o.name()), Some(o));
+        assert_eq!(
+            o.apply(w).lambda_rd,
+            w.lambda_rd,
+            "the demo branch is always on"
+        );
+    }
+}
