@@ -144,8 +144,8 @@ struct Routed {
     probs: Tensor,
     /// `log max(p, floor)` `[B, K+1]`.
     log_probs: Tensor,
-    /// `dh_k` `[B, H, d]` for k = 1..=K.
-    residuals: Vec<Tensor>,
+    /// `dh_k` for k = 1..=K, stacked `[K, B, H, d]`.
+    residuals: Tensor,
     /// `||dh_k||^2` `[B, K]`.
     residual_sq: Tensor,
 }
@@ -156,16 +156,19 @@ fn route(model: &TrainableReb, z: &Tensor, prob_floor: f64) -> Result<Routed, Mo
     // (`softmax_last_dim` has no backward pass; this one is made of differentiable ops.)
     let probs = candle_nn::ops::softmax(&logits, D::Minus1)?;
     let log_probs = probs.clamp(prob_floor, 1.0)?.log()?;
-    let residuals = model.residuals(z)?;
-    let sq = residuals
-        .iter()
-        .map(|r| r.sqr()?.sum(D::Minus1)?.mean(D::Minus1)?.unsqueeze(1))
-        .collect::<Result<Vec<_>, candle_core::Error>>()?;
+    let residuals = model.residuals_stacked(z)?;
+    // [K, B] -> [B, K]
+    let residual_sq = residuals
+        .sqr()?
+        .sum(D::Minus1)?
+        .mean(D::Minus1)?
+        .t()?
+        .contiguous()?;
     Ok(Routed {
         probs,
         log_probs,
         residuals,
-        residual_sq: Tensor::cat(&sq, 1)?,
+        residual_sq,
     })
 }
 
@@ -201,21 +204,27 @@ pub fn demo_terms(
     let routed = route(model, &batch.hidden, weights.prob_floor)?;
     let device = model.device();
     let k = model.shape.experts;
-    let action_loss = |x: &Tensor| -> Result<Tensor, ModelError> {
-        let v = model.project(x)?;
-        Ok((v - &batch.target)?
+    let (b, h, _) = batch.hidden.dims3()?;
+    let a = model.shape.action_dim;
+    let row_loss = |v: &Tensor| -> Result<Tensor, ModelError> {
+        // mean_t ||v_t - u_t||^2 over the last two dims.
+        Ok(v.broadcast_sub(&batch.target)?
             .sqr()?
             .sum(D::Minus1)?
-            .mean(D::Minus1)?
-            .unsqueeze(1)?)
+            .mean(D::Minus1)?)
     };
-    // The frozen output's loss l_0 only decides the router target; it is a constant.
-    let base = rows(&action_loss(&batch.hidden)?)?;
-    let mut expert_losses = Vec::with_capacity(k);
-    for r in &routed.residuals {
-        expert_losses.push(action_loss(&(&batch.hidden + r)?)?);
-    }
-    let expert_losses = Tensor::cat(&expert_losses, 1)?; // [B, K], l_1..l_K
+    let base_v = model.project(&batch.hidden)?; // [B, H, A]
+                                                // The frozen output's loss l_0 only decides the router target; it is a constant.
+    let base = rows(&row_loss(&base_v)?.unsqueeze(1)?)?;
+    // W_v (Z + dZ_k) + b_v = (W_v Z + b_v) + W_v dZ_k: one GEMM for all K experts.
+    let delta_v = routed
+        .residuals
+        .reshape((k * b * h, model.shape.hidden_dim))?
+        .matmul(&model.w_v.t()?)?
+        .reshape((k, b, h, a))?;
+    let expert_losses = row_loss(&delta_v.broadcast_add(&base_v)?)?
+        .t()?
+        .contiguous()?; // [B, K], l_1..l_K
     let values = rows(&expert_losses)?;
     // w over the experts only.
     let w: Vec<Vec<f64>> = values
@@ -244,7 +253,6 @@ pub fn demo_terms(
                 .collect()
         })
         .collect();
-    let b = values.len();
     let expert = (expert_losses * constant(&w, device)?)?.sum(1)?.mean(0)?;
     let class_weights = balanced_weights(&targets);
     let ce = (constant(&targets, device)? * &routed.log_probs)?
@@ -304,11 +312,12 @@ pub fn preserve_term(
     Ok(per_chunk.mean(0)?)
 }
 
-/// Distance `|| x / ||x|| - s ||` per chunk for pooled `x` `[B, d]` and prototypes `[B, d]`.
+/// Distance `|| x / ||x|| - s ||` per chunk for pooled `x` `[..., B, d]` and prototypes
+/// `[B, d]`: `[..., B]`.
 fn prototype_distance(pooled: &Tensor, prototypes: &Tensor) -> Result<Tensor, ModelError> {
-    let norm = (pooled.sqr()?.sum_keepdim(1)? + NORM_EPS)?.sqrt()?;
+    let norm = (pooled.sqr()?.sum_keepdim(D::Minus1)? + NORM_EPS)?.sqrt()?;
     let unit = pooled.broadcast_div(&norm)?;
-    Ok(((unit - prototypes)?.sqr()?.sum(1)? + NORM_EPS)?.sqrt()?)
+    Ok((unit.broadcast_sub(prototypes)?.sqr()?.sum(D::Minus1)? + NORM_EPS)?.sqrt()?)
 }
 
 /// Redirect and Trust on H- chunks: `(L_R, L_T)` (the same at every step).
@@ -322,15 +331,13 @@ pub fn redirect_trust_terms(
     let k = model.shape.experts;
     let pooled = batch.hidden.mean(1)?;
     let base = prototype_distance(&pooled, &batch.prototypes)?; // [B]
-    let gains = routed
-        .residuals
-        .iter()
-        .map(|r| {
-            let patched = (&pooled + r.mean(1)?)?;
-            Ok((&base - prototype_distance(&patched, &batch.prototypes)?)?.unsqueeze(1)?)
-        })
-        .collect::<Result<Vec<_>, ModelError>>()?;
-    let gains = Tensor::cat(&gains, 1)?; // [B, K]
+                                                                // Patched pooled representations of every expert, [K, B, d].
+    let patched = routed.residuals.mean(2)?.broadcast_add(&pooled)?;
+    let gains = prototype_distance(&patched, &batch.prototypes)?
+        .broadcast_sub(&base)?
+        .neg()?
+        .t()?
+        .contiguous()?; // [B, K]
     let utility = (&gains - (&routed.residual_sq * weights.lambda_u)?)?;
     let targets: Vec<Vec<f64>> = rows(&utility)?
         .iter()

@@ -36,6 +36,8 @@ enum Command {
     SynthBench(SynthBenchArgs),
     /// Run the frozen policy over raw episodes once and store the hidden states.
     Cache(CacheArgs),
+    /// Training speed on random data at the given shapes (default: the paper's): steps/s and the projected time of a run.
+    TrainSpeed(SpeedArgs),
     /// Route traces: per-chunk routing probabilities and prototype distances along episodes (SVG).
     Trace(TraceArgs),
     /// VLM annotation of rollouts: `prepare` contact sheets and prompts, `ingest` the answers into labels.json.
@@ -455,6 +457,128 @@ const ABLATIONS: [&str; 9] = [
     "manual-onset",
 ];
 
+#[derive(Args)]
+struct SpeedArgs {
+    /// d.
+    #[arg(long, default_value_t = 1024)]
+    hidden_dim: usize,
+    /// d_e.
+    #[arg(long, default_value_t = 704)]
+    expert_dim: usize,
+    /// K.
+    #[arg(long, default_value_t = 8)]
+    experts: usize,
+    /// H.
+    #[arg(long, default_value_t = 50)]
+    horizon: usize,
+    /// A.
+    #[arg(long, default_value_t = 32)]
+    action_dim: usize,
+    /// Global batch (split 2:1:1).
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Timed steps (after one untimed step).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Steps of the run to project (the paper: 30k).
+    #[arg(long, default_value_t = 30_000)]
+    run_steps: usize,
+    /// Train on the first CUDA GPU (needs the `cuda` build feature).
+    #[arg(long)]
+    cuda: bool,
+}
+
+fn train_speed(args: &SpeedArgs) -> CliResult {
+    use failpatch::reb::Rng;
+    let device = if args.cuda {
+        Device::new_cuda(0)?
+    } else {
+        Device::Cpu
+    };
+    let (h, d, a) = (args.horizon, args.hidden_dim, args.action_dim);
+    let mut rng = Rng::new(5);
+    let mut normals = |n: usize, std: f32| (0..n).map(|_| std * rng.normal()).collect::<Vec<f32>>();
+    let demos_n = 64;
+    let demos = DemoSet {
+        horizon: h,
+        hidden_dim: d,
+        action_dim: a,
+        hidden: normals(demos_n * h * d, 1.0),
+        target: normals(demos_n * h * a, 1.0),
+        task: vec![0; demos_n],
+        source_chunk: (0..demos_n).collect(),
+        flow_time: Vec::new(),
+    };
+    let (rollouts_n, chunks) = (16, 4);
+    let rollouts = RolloutSet {
+        horizon: h,
+        hidden_dim: d,
+        hidden: normals(rollouts_n * chunks * h * d, 1.0),
+        chunk_rollout: (0..rollouts_n * chunks).map(|i| i / chunks).collect(),
+        chunk_index: (0..rollouts_n * chunks).map(|i| i % chunks).collect(),
+        rollout_task: vec![0; rollouts_n],
+        rollout_success: (0..rollouts_n).map(|r| r % 2 == 0).collect(),
+    };
+    let labels = Labels::new(
+        (0..rollouts_n)
+            .map(|r| failpatch_trainer::data::RolloutLabel {
+                rollout: r,
+                success: r % 2 == 0,
+                reliable_success: (r % 2 == 0).then_some(true),
+                failure_onset_chunk: (r % 2 == 1).then_some(1),
+                confidence: 1.0,
+                failure_type: String::new(),
+                notes: String::new(),
+            })
+            .collect(),
+    );
+    let projection = FrozenProjection {
+        action_dim: a,
+        hidden_dim: d,
+        weight: normals(a * d, 1.0 / (d as f32).sqrt()),
+        bias: vec![0.0; a],
+    };
+    let prepared = prep::prepare(&rollouts, &labels, 20)?;
+    let data = TrainData {
+        demos: &demos,
+        rollouts: &rollouts,
+        prepared: &prepared,
+        projection: &projection,
+    };
+    let config = |steps: usize| TrainConfig {
+        experts: args.experts,
+        expert_dim: args.expert_dim,
+        steps,
+        batch: args.batch,
+        demo_null_off_steps: 0,
+        checkpoint_every: 0,
+        log_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    // One untimed step (allocation, kernel selection), then the timed ones.
+    train::train(&data, &config(1), &device, None)?;
+    let started = std::time::Instant::now();
+    train::train(&data, &config(args.steps + 1), &device, None)?;
+    let total = started.elapsed().as_secs_f64();
+    // The second run includes one step's worth of set-up again: subtract the first.
+    let started = std::time::Instant::now();
+    train::train(&data, &config(1), &device, None)?;
+    let one = started.elapsed().as_secs_f64();
+    let per_step = ((total - one) / args.steps as f64).max(1e-9);
+    println!(
+        "train speed: d {d}, d_e {}, K {}, H {h}, A {a}, batch {} on {}: {:.3} s/step, {:.3} steps/s; {} steps: {:.1} h",
+        args.expert_dim,
+        args.experts,
+        args.batch,
+        if args.cuda { "cuda:0" } else { "CPU" },
+        per_step,
+        1.0 / per_step,
+        args.run_steps,
+        per_step * args.run_steps as f64 / 3600.0
+    );
+    Ok(())
+}
+
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum EpisodeKindArg {
     Demos,
@@ -745,6 +869,7 @@ fn run(command: Command) -> CliResult {
         }
         Command::SynthBench(args) => synth_bench(&args),
         Command::Cache(args) => cache(&args),
+        Command::TrainSpeed(args) => train_speed(&args),
         Command::Trace(args) => trace(&args),
         Command::Annotate { command } => failpatch_trainer::annotate::run(command),
         Command::Probe(args) => failpatch_trainer::probe::run(&args),

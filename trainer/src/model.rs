@@ -5,6 +5,11 @@
 //! Shapes (docs/method.md): `Z` `[B, H, d]`; pooled `h = mean_t Z_t` `[B, d]`;
 //! `logits = LN(h) W_r^T + b_r` `[B, K+1]`; expert k: `dZ_k = s * W_down,k [SiLU(W_gate,k Z) * (W_up,k Z)]`
 //! on every row; `v = Z' W_v^T + b_v`.
+//!
+//! The experts' weights are stacked so the dense K-expert forward is one GEMM per
+//! projection: the gate and up projections of all experts are one `[K d_e, d]` matrix
+//! each (rows `(k-1) d_e .. k d_e` are expert k's), applied to all `B H` rows at once, and
+//! the down projections one batched `[K, d, d_e]` product.
 
 use crate::data::{self, DataError, FrozenProjection, Tensor as OutTensor};
 use candle_core::{DType, Device, Tensor, Var, D};
@@ -46,16 +51,6 @@ pub struct RebShape {
     pub action_dim: usize,
 }
 
-/// One SwiGLU expert's weights (`[d_e, d]`, `[d_e, d]`, `[d, d_e]`, PyTorch layout).
-pub struct Expert {
-    /// `W_gate`.
-    pub gate: Var,
-    /// `W_up`.
-    pub up: Var,
-    /// `W_down` (zero-initialised, so a fresh REB is the identity).
-    pub down: Var,
-}
-
 /// The trainable REB plus the frozen `W_v`.
 pub struct TrainableReb {
     /// Sizes.
@@ -68,8 +63,13 @@ pub struct TrainableReb {
     pub router_weight: Var,
     /// Router bias `[K+1]`.
     pub router_bias: Var,
-    /// Experts 1..=K (index 0 here is route 1).
-    pub experts: Vec<Expert>,
+    /// `W_gate` of experts 1..=K stacked, `[K d_e, d]` (PyTorch layout per expert).
+    pub gate: Var,
+    /// `W_up` of experts 1..=K stacked, `[K d_e, d]`.
+    pub up: Var,
+    /// `W_down` of experts 1..=K, `[K, d, d_e]` (zero-initialised, so a fresh REB is the
+    /// identity).
+    pub down: Var,
     /// Frozen `W_v` `[A, d]` (not trained).
     pub w_v: Tensor,
     /// Frozen `b_v` `[A]`.
@@ -112,15 +112,20 @@ impl TrainableReb {
         let router_weight = var(normals(&mut rng, (k + 1) * d, ROUTER_INIT_STD), &[k + 1, d])?;
         let router_bias = var(vec![0.0; k + 1], &[k + 1])?;
         let std = 1.0 / (d as f32).sqrt();
-        let experts = (0..k)
-            .map(|_| {
-                Ok(Expert {
-                    gate: var(normals(&mut rng, de * d, std), &[de, d])?,
-                    up: var(normals(&mut rng, de * d, std), &[de, d])?,
-                    down: var(vec![0.0; d * de], &[d, de])?,
-                })
-            })
-            .collect::<Result<Vec<_>, candle_core::Error>>()?;
+        // Expert by expert (gate, then up), as the weights were always drawn.
+        let (mut gate, mut up) = (
+            Vec::with_capacity(k * de * d),
+            Vec::with_capacity(k * de * d),
+        );
+        for _ in 0..k {
+            gate.extend(normals(&mut rng, de * d, std));
+            up.extend(normals(&mut rng, de * d, std));
+        }
+        let experts = [
+            var(gate, &[k * de, d])?,
+            var(up, &[k * de, d])?,
+            var(vec![0.0; k * d * de], &[k, d, de])?,
+        ];
         Self::assemble(
             shape,
             [norm_weight, norm_bias, router_weight, router_bias],
@@ -152,16 +157,21 @@ impl TrainableReb {
         check_projection(shape, projection)?;
         let (d, de) = (shape.hidden_dim, shape.expert_dim);
         let var = |values: &[f32], dims: &[usize]| Var::from_vec(values.to_vec(), dims, device);
-        let experts = (1..=shape.experts)
-            .filter_map(|r| weights.expert(r))
-            .map(|(gate, up, down)| {
-                Ok(Expert {
-                    gate: var(gate, &[de, d])?,
-                    up: var(up, &[de, d])?,
-                    down: var(down, &[d, de])?,
-                })
-            })
-            .collect::<Result<Vec<_>, candle_core::Error>>()?;
+        let (mut gate, mut up, mut down) = (Vec::new(), Vec::new(), Vec::new());
+        for r in 1..=shape.experts {
+            let (g, u, w) = weights.expert(r).ok_or_else(|| {
+                ModelError::Reb(format!("{}: expert {r} is missing", path.display()))
+            })?;
+            gate.extend_from_slice(g);
+            up.extend_from_slice(u);
+            down.extend_from_slice(w);
+        }
+        let k = shape.experts;
+        let experts = [
+            var(&gate, &[k * de, d])?,
+            var(&up, &[k * de, d])?,
+            var(&down, &[k, d, de])?,
+        ];
         let (norm_weight, norm_bias) = weights.router_norm();
         let (router_weight, router_bias) = weights.router_proj();
         let config = weights.config();
@@ -184,7 +194,7 @@ impl TrainableReb {
     fn assemble(
         shape: RebShape,
         [norm_weight, norm_bias, router_weight, router_bias]: [Var; 4],
-        experts: Vec<Expert>,
+        [gate, up, down]: [Var; 3],
         projection: &FrozenProjection,
         layer_norm_eps: f64,
         residual_scale: f64,
@@ -197,7 +207,9 @@ impl TrainableReb {
             norm_bias,
             router_weight,
             router_bias,
-            experts,
+            gate,
+            up,
+            down,
             w_v: Tensor::from_vec(projection.weight.clone(), (a, d), device)?,
             b_v: Tensor::from_vec(projection.bias.clone(), a, device)?,
             projection: projection.clone(),
@@ -221,9 +233,7 @@ impl TrainableReb {
             self.router_weight.clone(),
             self.router_bias.clone(),
         ];
-        for e in &self.experts {
-            vars.extend([e.gate.clone(), e.up.clone(), e.down.clone()]);
-        }
+        vars.extend([self.gate.clone(), self.up.clone(), self.down.clone()]);
         vars
     }
 
@@ -251,20 +261,28 @@ impl TrainableReb {
         )?)
     }
 
-    /// The scaled residuals `s * dZ_k` `[B, H, d]` of every expert k = 1..=K, applied to
-    /// every row of `z` `[B, H, d]`.
-    pub fn residuals(&self, z: &Tensor) -> Result<Vec<Tensor>, ModelError> {
+    /// The scaled residuals `s * dZ_k` of every expert k = 1..=K applied to every row of
+    /// `z` `[B, H, d]`, stacked: `[K, B, H, d]`. One GEMM for the gate projections of all
+    /// experts, one for the up projections, one batched GEMM for the down projections.
+    pub fn residuals_stacked(&self, z: &Tensor) -> Result<Tensor, ModelError> {
         let (b, h, d) = z.dims3()?;
+        let (k, de) = (self.shape.experts, self.shape.expert_dim);
         let rows = z.reshape((b * h, d))?;
-        self.experts
-            .iter()
-            .map(|e| {
-                let gate = rows.matmul(&e.gate.as_tensor().t()?)?;
-                let up = rows.matmul(&e.up.as_tensor().t()?)?;
-                let hidden = (candle_nn::ops::silu(&gate)? * up)?;
-                let delta = hidden.matmul(&e.down.as_tensor().t()?)?;
-                Ok((delta * self.residual_scale)?.reshape((b, h, d))?)
-            })
+        let gate = rows.matmul(&self.gate.as_tensor().t()?)?; // [B H, K d_e]
+        let up = rows.matmul(&self.up.as_tensor().t()?)?;
+        let hidden = (candle_nn::ops::silu(&gate)? * up)?
+            .reshape((b * h, k, de))?
+            .transpose(0, 1)?
+            .contiguous()?; // [K, B H, d_e]
+        let delta = hidden.matmul(&self.down.as_tensor().transpose(1, 2)?)?; // [K, B H, d]
+        Ok((delta * self.residual_scale)?.reshape((k, b, h, d))?)
+    }
+
+    /// The residuals of [`TrainableReb::residuals_stacked`], one `[B, H, d]` per expert.
+    pub fn residuals(&self, z: &Tensor) -> Result<Vec<Tensor>, ModelError> {
+        let stacked = self.residuals_stacked(z)?;
+        (0..self.shape.experts)
+            .map(|k| Ok(stacked.get(k)?))
             .collect()
     }
 
@@ -308,22 +326,24 @@ impl TrainableReb {
             ("router.proj.weight".into(), vec![k + 1, d], router_weight),
             ("router.proj.bias".into(), vec![k + 1], router_bias),
         ];
-        for (i, e) in self.experts.iter().enumerate() {
+        let (gate, up, down) = (values(&self.gate)?, values(&self.up)?, values(&self.down)?);
+        let n = de * d;
+        for i in 0..k {
             let r = i + 1;
             owned.push((
                 format!("experts.{r}.gate.weight"),
                 vec![de, d],
-                values(&e.gate)?,
+                gate[i * n..(i + 1) * n].to_vec(),
             ));
             owned.push((
                 format!("experts.{r}.up.weight"),
                 vec![de, d],
-                values(&e.up)?,
+                up[i * n..(i + 1) * n].to_vec(),
             ));
             owned.push((
                 format!("experts.{r}.down.weight"),
                 vec![d, de],
-                values(&e.down)?,
+                down[i * n..(i + 1) * n].to_vec(),
             ));
         }
         owned.push((
