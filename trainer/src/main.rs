@@ -912,7 +912,15 @@ fn synth_bench(args: &SynthBenchArgs) -> CliResult {
             )
         })?],
     };
-    let world = sim::SimWorld::new(args.sim.config());
+    let sim_config = args.sim.config();
+    if sim_config.action_dim > sim_config.hidden_dim || sim_config.chunks < 2 {
+        return Err(format!(
+            "the closed-loop world needs --action-dim <= --hidden-dim (the state enters the hidden states through W_v's pseudo-inverse) and at least 2 chunks; got A = {}, d = {}, {} chunks",
+            sim_config.action_dim, sim_config.hidden_dim, sim_config.chunks
+        )
+        .into());
+    }
+    let world = sim::SimWorld::new(sim_config);
     world.write(&args.sim.out)?;
     let (train_split, test_split) = (world.data(0), world.data(1));
     let base_config = TrainConfig {

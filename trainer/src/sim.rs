@@ -195,7 +195,8 @@ pub enum Actor<'a> {
 }
 
 impl SimWorld {
-    /// Draws the world from `config.seed`.
+    /// Draws the world from `config.seed`. Needs `action_dim <= hidden_dim` (a Gaussian
+    /// `W_v` then has full row rank, so `P = -W_v^+` exists).
     pub fn new(config: SimConfig) -> Self {
         let (d, a) = (config.hidden_dim, config.action_dim);
         let mut rng = Rng::new(config.seed ^ 0xC105_ED10_0000_0001);
