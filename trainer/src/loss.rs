@@ -139,6 +139,7 @@ pub struct Loss {
 }
 
 /// What the model computes for one batch: probabilities and residuals.
+#[derive(Clone)]
 struct Routed {
     /// `p` `[B, K+1]`.
     probs: Tensor,
@@ -172,6 +173,18 @@ fn route(model: &TrainableReb, z: &Tensor, prob_floor: f64) -> Result<Routed, Mo
     })
 }
 
+impl Routed {
+    /// The chunks `start..start + len` of the batch.
+    fn narrow(&self, start: usize, len: usize) -> Result<Self, ModelError> {
+        Ok(Self {
+            probs: self.probs.narrow(0, start, len)?,
+            log_probs: self.log_probs.narrow(0, start, len)?,
+            residuals: self.residuals.narrow(1, start, len)?,
+            residual_sq: self.residual_sq.narrow(0, start, len)?,
+        })
+    }
+}
+
 /// Softmax of plain values.
 fn softmax(values: &[f64]) -> Vec<f64> {
     let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -202,6 +215,15 @@ pub fn demo_terms(
     schedule: StepSchedule,
 ) -> Result<(Tensor, Tensor), ModelError> {
     let routed = route(model, &batch.hidden, weights.prob_floor)?;
+    demo_terms_routed(model, batch, &routed, schedule)
+}
+
+fn demo_terms_routed(
+    model: &TrainableReb,
+    batch: &DemoBatch,
+    routed: &Routed,
+    schedule: StepSchedule,
+) -> Result<(Tensor, Tensor), ModelError> {
     let device = model.device();
     let k = model.shape.experts;
     let (b, h, _) = batch.hidden.dims3()?;
@@ -300,7 +322,10 @@ pub fn preserve_term(
     hidden: &Tensor,
     weights: &LossWeights,
 ) -> Result<Tensor, ModelError> {
-    let routed = route(model, hidden, weights.prob_floor)?;
+    preserve_term_routed(model, &route(model, hidden, weights.prob_floor)?)
+}
+
+fn preserve_term_routed(model: &TrainableReb, routed: &Routed) -> Result<Tensor, ModelError> {
     let k = model.shape.experts;
     let p_experts = routed.probs.narrow(1, 1, k)?;
     let size = (p_experts * &routed.residual_sq)?.sum(1)?;
@@ -327,6 +352,15 @@ pub fn redirect_trust_terms(
     weights: &LossWeights,
 ) -> Result<(Tensor, Tensor), ModelError> {
     let routed = route(model, &batch.hidden, weights.prob_floor)?;
+    redirect_trust_terms_routed(model, batch, &routed, weights)
+}
+
+fn redirect_trust_terms_routed(
+    model: &TrainableReb,
+    batch: &MinusBatch,
+    routed: &Routed,
+    weights: &LossWeights,
+) -> Result<(Tensor, Tensor), ModelError> {
     let device = model.device();
     let k = model.shape.experts;
     let pooled = batch.hidden.mean(1)?;
@@ -373,19 +407,46 @@ pub fn objective(
     schedule: StepSchedule,
 ) -> Result<Loss, ModelError> {
     let zero = Tensor::zeros((), candle_core::DType::F32, model.device())?;
+    let plus = plus.filter(|_| weights.lambda_p != 0.0);
+    let minus = minus.filter(|_| weights.lambda_r != 0.0 || weights.lambda_t != 0.0);
+    // One forward over the chunks of every branch (one GEMM per projection for the whole
+    // global batch), then each term on its branch's rows.
+    let parts: Vec<&Tensor> = [demos.map(|b| &b.hidden), plus, minus.map(|b| &b.hidden)]
+        .into_iter()
+        .flatten()
+        .collect();
+    let all = match parts.as_slice() {
+        [] => None,
+        [one] => Some(route(model, one, weights.prob_floor)?),
+        many => Some(route(model, &Tensor::cat(many, 0)?, weights.prob_floor)?),
+    };
+    let mut start = 0;
+    let mut take = |hidden: &Tensor| -> Result<Routed, ModelError> {
+        let n = hidden.dim(0)?;
+        let routed = all
+            .as_ref()
+            .expect("a branch is present, so the forward ran")
+            .narrow(start, n)?;
+        start += n;
+        Ok(routed)
+    };
     let (expert, router) = match demos {
-        Some(batch) => demo_terms(model, batch, weights, schedule)?,
+        Some(batch) => {
+            let routed = take(&batch.hidden)?;
+            demo_terms_routed(model, batch, &routed, schedule)?
+        }
         None => (zero.clone(), zero.clone()),
     };
     let preserve = match plus {
-        Some(hidden) if weights.lambda_p != 0.0 => preserve_term(model, hidden, weights)?,
-        _ => zero.clone(),
+        Some(hidden) => preserve_term_routed(model, &take(hidden)?)?,
+        None => zero.clone(),
     };
     let (redirect, trust) = match minus {
-        Some(batch) if weights.lambda_r != 0.0 || weights.lambda_t != 0.0 => {
-            redirect_trust_terms(model, batch, weights)?
+        Some(batch) => {
+            let routed = take(&batch.hidden)?;
+            redirect_trust_terms_routed(model, batch, &routed, weights)?
         }
-        _ => (zero.clone(), zero),
+        None => (zero.clone(), zero),
     };
     let total = (&expert
         + (&router * weights.lambda_rd)?
