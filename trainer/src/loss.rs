@@ -27,6 +27,9 @@
 //! - `L_T = sum_{k>=1} q_k ||dh_k||^2` on H-;
 //! - total `L_expert + lambda_rd L_router_demo + lambda_P L_P + lambda_R L_R + lambda_T L_T`.
 //!
+//! No-Null ablation ([`TrainableReb::null_route`] false): the Null logit is a masked
+//! constant, `q_0 = 0` in both router targets and Preserve is `sum_k p_k ||dh_k||^2` alone.
+//!
 //! Warm-up (the first 5k of 30k steps, [`StepSchedule::demo_null_target`] false): only the
 //! demo router target leaves Null out (`q_0 = 0`, the target is `w` over the experts).
 //! Preserve (with `-log p_0`), Redirect (with its Null target) and Trust are unchanged from
@@ -136,13 +139,14 @@ pub struct Loss {
 }
 
 /// What the model computes for one batch: probabilities and residuals.
+#[derive(Clone)]
 struct Routed {
     /// `p` `[B, K+1]`.
     probs: Tensor,
     /// `log max(p, floor)` `[B, K+1]`.
     log_probs: Tensor,
-    /// `dh_k` `[B, H, d]` for k = 1..=K.
-    residuals: Vec<Tensor>,
+    /// `dh_k` for k = 1..=K, stacked `[K, B, H, d]`.
+    residuals: Tensor,
     /// `||dh_k||^2` `[B, K]`.
     residual_sq: Tensor,
 }
@@ -153,17 +157,32 @@ fn route(model: &TrainableReb, z: &Tensor, prob_floor: f64) -> Result<Routed, Mo
     // (`softmax_last_dim` has no backward pass; this one is made of differentiable ops.)
     let probs = candle_nn::ops::softmax(&logits, D::Minus1)?;
     let log_probs = probs.clamp(prob_floor, 1.0)?.log()?;
-    let residuals = model.residuals(z)?;
-    let sq = residuals
-        .iter()
-        .map(|r| r.sqr()?.sum(D::Minus1)?.mean(D::Minus1)?.unsqueeze(1))
-        .collect::<Result<Vec<_>, candle_core::Error>>()?;
+    let residuals = model.residuals_stacked(z)?;
+    // [K, B] -> [B, K]
+    let residual_sq = residuals
+        .sqr()?
+        .sum(D::Minus1)?
+        .mean(D::Minus1)?
+        .t()?
+        .contiguous()?;
     Ok(Routed {
         probs,
         log_probs,
         residuals,
-        residual_sq: Tensor::cat(&sq, 1)?,
+        residual_sq,
     })
+}
+
+impl Routed {
+    /// The chunks `start..start + len` of the batch.
+    fn narrow(&self, start: usize, len: usize) -> Result<Self, ModelError> {
+        Ok(Self {
+            probs: self.probs.narrow(0, start, len)?,
+            log_probs: self.log_probs.narrow(0, start, len)?,
+            residuals: self.residuals.narrow(1, start, len)?,
+            residual_sq: self.residual_sq.narrow(0, start, len)?,
+        })
+    }
 }
 
 /// Softmax of plain values.
@@ -196,23 +215,38 @@ pub fn demo_terms(
     schedule: StepSchedule,
 ) -> Result<(Tensor, Tensor), ModelError> {
     let routed = route(model, &batch.hidden, weights.prob_floor)?;
+    demo_terms_routed(model, batch, &routed, schedule)
+}
+
+fn demo_terms_routed(
+    model: &TrainableReb,
+    batch: &DemoBatch,
+    routed: &Routed,
+    schedule: StepSchedule,
+) -> Result<(Tensor, Tensor), ModelError> {
     let device = model.device();
     let k = model.shape.experts;
-    let action_loss = |x: &Tensor| -> Result<Tensor, ModelError> {
-        let v = model.project(x)?;
-        Ok((v - &batch.target)?
+    let (b, h, _) = batch.hidden.dims3()?;
+    let a = model.shape.action_dim;
+    let row_loss = |v: &Tensor| -> Result<Tensor, ModelError> {
+        // mean_t ||v_t - u_t||^2 over the last two dims.
+        Ok(v.broadcast_sub(&batch.target)?
             .sqr()?
             .sum(D::Minus1)?
-            .mean(D::Minus1)?
-            .unsqueeze(1)?)
+            .mean(D::Minus1)?)
     };
-    // The frozen output's loss l_0 only decides the router target; it is a constant.
-    let base = rows(&action_loss(&batch.hidden)?)?;
-    let mut expert_losses = Vec::with_capacity(k);
-    for r in &routed.residuals {
-        expert_losses.push(action_loss(&(&batch.hidden + r)?)?);
-    }
-    let expert_losses = Tensor::cat(&expert_losses, 1)?; // [B, K], l_1..l_K
+    let base_v = model.project(&batch.hidden)?; // [B, H, A]
+                                                // The frozen output's loss l_0 only decides the router target; it is a constant.
+    let base = rows(&row_loss(&base_v)?.unsqueeze(1)?)?;
+    // W_v (Z + dZ_k) + b_v = (W_v Z + b_v) + W_v dZ_k: one GEMM for all K experts.
+    let delta_v = routed
+        .residuals
+        .reshape((k * b * h, model.shape.hidden_dim))?
+        .matmul(&model.w_v.t()?)?
+        .reshape((k, b, h, a))?;
+    let expert_losses = row_loss(&delta_v.broadcast_add(&base_v)?)?
+        .t()?
+        .contiguous()?; // [B, K], l_1..l_K
     let values = rows(&expert_losses)?;
     // w over the experts only.
     let w: Vec<Vec<f64>> = values
@@ -231,7 +265,7 @@ pub fn demo_terms(
         .zip(&w)
         .map(|((l, l0), w)| {
             let best_expert = l.iter().copied().fold(f64::INFINITY, f64::min);
-            let q0 = if schedule.demo_null_target && best_expert >= l0[0] {
+            let q0 = if schedule.demo_null_target && model.null_route && best_expert >= l0[0] {
                 1.0
             } else {
                 0.0
@@ -241,7 +275,6 @@ pub fn demo_terms(
                 .collect()
         })
         .collect();
-    let b = values.len();
     let expert = (expert_losses * constant(&w, device)?)?.sum(1)?.mean(0)?;
     let class_weights = balanced_weights(&targets);
     let ce = (constant(&targets, device)? * &routed.log_probs)?
@@ -289,19 +322,27 @@ pub fn preserve_term(
     hidden: &Tensor,
     weights: &LossWeights,
 ) -> Result<Tensor, ModelError> {
-    let routed = route(model, hidden, weights.prob_floor)?;
+    preserve_term_routed(model, &route(model, hidden, weights.prob_floor)?)
+}
+
+fn preserve_term_routed(model: &TrainableReb, routed: &Routed) -> Result<Tensor, ModelError> {
     let k = model.shape.experts;
     let p_experts = routed.probs.narrow(1, 1, k)?;
     let size = (p_experts * &routed.residual_sq)?.sum(1)?;
+    if !model.null_route {
+        // No Null route: only the residual-size part is left.
+        return Ok(size.mean(0)?);
+    }
     let per_chunk = (size - routed.log_probs.narrow(1, 0, 1)?.squeeze(1)?)?;
     Ok(per_chunk.mean(0)?)
 }
 
-/// Distance `|| x / ||x|| - s ||` per chunk for pooled `x` `[B, d]` and prototypes `[B, d]`.
+/// Distance `|| x / ||x|| - s ||` per chunk for pooled `x` `[..., B, d]` and prototypes
+/// `[B, d]`: `[..., B]`.
 fn prototype_distance(pooled: &Tensor, prototypes: &Tensor) -> Result<Tensor, ModelError> {
-    let norm = (pooled.sqr()?.sum_keepdim(1)? + NORM_EPS)?.sqrt()?;
+    let norm = (pooled.sqr()?.sum_keepdim(D::Minus1)? + NORM_EPS)?.sqrt()?;
     let unit = pooled.broadcast_div(&norm)?;
-    Ok(((unit - prototypes)?.sqr()?.sum(1)? + NORM_EPS)?.sqrt()?)
+    Ok((unit.broadcast_sub(prototypes)?.sqr()?.sum(D::Minus1)? + NORM_EPS)?.sqrt()?)
 }
 
 /// Redirect and Trust on H- chunks: `(L_R, L_T)` (the same at every step).
@@ -311,26 +352,33 @@ pub fn redirect_trust_terms(
     weights: &LossWeights,
 ) -> Result<(Tensor, Tensor), ModelError> {
     let routed = route(model, &batch.hidden, weights.prob_floor)?;
+    redirect_trust_terms_routed(model, batch, &routed, weights)
+}
+
+fn redirect_trust_terms_routed(
+    model: &TrainableReb,
+    batch: &MinusBatch,
+    routed: &Routed,
+    weights: &LossWeights,
+) -> Result<(Tensor, Tensor), ModelError> {
     let device = model.device();
     let k = model.shape.experts;
     let pooled = batch.hidden.mean(1)?;
     let base = prototype_distance(&pooled, &batch.prototypes)?; // [B]
-    let gains = routed
-        .residuals
-        .iter()
-        .map(|r| {
-            let patched = (&pooled + r.mean(1)?)?;
-            Ok((&base - prototype_distance(&patched, &batch.prototypes)?)?.unsqueeze(1)?)
-        })
-        .collect::<Result<Vec<_>, ModelError>>()?;
-    let gains = Tensor::cat(&gains, 1)?; // [B, K]
+                                                                // Patched pooled representations of every expert, [K, B, d].
+    let patched = routed.residuals.mean(2)?.broadcast_add(&pooled)?;
+    let gains = prototype_distance(&patched, &batch.prototypes)?
+        .broadcast_sub(&base)?
+        .neg()?
+        .t()?
+        .contiguous()?; // [B, K]
     let utility = (&gains - (&routed.residual_sq * weights.lambda_u)?)?;
     let targets: Vec<Vec<f64>> = rows(&utility)?
         .iter()
         .map(|a| {
             let best = a.iter().copied().fold(f64::NEG_INFINITY, f64::max);
             let mut q = vec![0.0; k + 1];
-            if best <= weights.null_margin {
+            if model.null_route && best <= weights.null_margin {
                 q[0] = 1.0;
             } else {
                 let scaled: Vec<f64> = a.iter().map(|v| v / weights.temperature).collect();
@@ -359,19 +407,46 @@ pub fn objective(
     schedule: StepSchedule,
 ) -> Result<Loss, ModelError> {
     let zero = Tensor::zeros((), candle_core::DType::F32, model.device())?;
+    let plus = plus.filter(|_| weights.lambda_p != 0.0);
+    let minus = minus.filter(|_| weights.lambda_r != 0.0 || weights.lambda_t != 0.0);
+    // One forward over the chunks of every branch (one GEMM per projection for the whole
+    // global batch), then each term on its branch's rows.
+    let parts: Vec<&Tensor> = [demos.map(|b| &b.hidden), plus, minus.map(|b| &b.hidden)]
+        .into_iter()
+        .flatten()
+        .collect();
+    let all = match parts.as_slice() {
+        [] => None,
+        [one] => Some(route(model, one, weights.prob_floor)?),
+        many => Some(route(model, &Tensor::cat(many, 0)?, weights.prob_floor)?),
+    };
+    let mut start = 0;
+    let mut take = |hidden: &Tensor| -> Result<Routed, ModelError> {
+        let n = hidden.dim(0)?;
+        let routed = all
+            .as_ref()
+            .expect("a branch is present, so the forward ran")
+            .narrow(start, n)?;
+        start += n;
+        Ok(routed)
+    };
     let (expert, router) = match demos {
-        Some(batch) => demo_terms(model, batch, weights, schedule)?,
+        Some(batch) => {
+            let routed = take(&batch.hidden)?;
+            demo_terms_routed(model, batch, &routed, schedule)?
+        }
         None => (zero.clone(), zero.clone()),
     };
     let preserve = match plus {
-        Some(hidden) if weights.lambda_p != 0.0 => preserve_term(model, hidden, weights)?,
-        _ => zero.clone(),
+        Some(hidden) => preserve_term_routed(model, &take(hidden)?)?,
+        None => zero.clone(),
     };
     let (redirect, trust) = match minus {
-        Some(batch) if weights.lambda_r != 0.0 || weights.lambda_t != 0.0 => {
-            redirect_trust_terms(model, batch, weights)?
+        Some(batch) => {
+            let routed = take(&batch.hidden)?;
+            redirect_trust_terms_routed(model, batch, &routed, weights)?
         }
-        _ => (zero.clone(), zero),
+        None => (zero.clone(), zero),
     };
     let total = (&expert
         + (&router * weights.lambda_rd)?

@@ -7,6 +7,7 @@ use failpatch_trainer::data::{DemoSet, FrozenProjection, Labels, RolloutSet};
 use failpatch_trainer::eval::{self, EvalReport};
 use failpatch_trainer::loss::LossWeights;
 use failpatch_trainer::prep;
+use failpatch_trainer::sim::SimConfig;
 use failpatch_trainer::synth::{self, SynthConfig, SynthWorld};
 use failpatch_trainer::train::{self, BatchSplit, LrSchedule, Objective, TrainConfig, TrainData};
 use std::path::{Path, PathBuf};
@@ -31,10 +32,12 @@ enum Command {
     Evaluate(EvalArgs),
     /// Write the synthetic benchmark (planted failure region and correction).
     Synth(SynthArgs),
-    /// Synthetic benchmark end to end: generate, train each objective, evaluate on the held-out split.
+    /// Closed-loop synthetic benchmark: generate, train every ablation, success rate over seeded episodes (and held-out metrics).
     SynthBench(SynthBenchArgs),
     /// Run the frozen policy over raw episodes once and store the hidden states.
     Cache(CacheArgs),
+    /// Training speed on random data at the given shapes (default: the paper's): steps/s and the projected time of a run.
+    TrainSpeed(SpeedArgs),
     /// Route traces: per-chunk routing probabilities and prototype distances along episodes (SVG).
     Trace(TraceArgs),
     /// VLM annotation of rollouts: `prepare` contact sheets and prompts, `ingest` the answers into labels.json.
@@ -65,9 +68,17 @@ impl From<LrScheduleArg> for LrSchedule {
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum ObjectiveArg {
+    /// L_expert + L_router_demo.
     DemoOnly,
+    /// Demo + Preserve.
     Preserve,
+    /// Demo + Redirect.
     Redirect,
+    /// Demo + Trust.
+    Trust,
+    /// Demo + Preserve + Redirect.
+    PreserveRedirect,
+    /// Demo + Preserve + Redirect + Trust.
     Full,
 }
 
@@ -77,6 +88,8 @@ impl From<ObjectiveArg> for Objective {
             ObjectiveArg::DemoOnly => Objective::DemoOnly,
             ObjectiveArg::Preserve => Objective::Preserve,
             ObjectiveArg::Redirect => Objective::Redirect,
+            ObjectiveArg::Trust => Objective::Trust,
+            ObjectiveArg::PreserveRedirect => Objective::PreserveRedirect,
             ObjectiveArg::Full => Objective::Full,
         }
     }
@@ -169,9 +182,15 @@ struct Hyper {
     /// Floor of the probabilities whose logs are taken.
     #[arg(long, default_value_t = 1e-6)]
     prob_floor: f64,
-    /// Which terms are on (the ablation ladder).
+    /// Which terms are on (the ablation ladder). The other ablations are flags: a
+    /// parameter-matched single expert is `--experts 1 --expert-dim 5632` (8 x 704),
+    /// no-Null is `--no-null`, manual-onset labels are `--labels manual.json`.
     #[arg(long, value_enum, default_value = "full")]
     objective: ObjectiveArg,
+    /// No Null route, in training and at inference (the saved Null bias is -1e4, so the
+    /// runtime's Top-1 never picks it).
+    #[arg(long)]
+    no_null: bool,
     /// Seed of the initial weights and the sampling (the paper: 42).
     #[arg(long, default_value_t = 42)]
     seed: u64,
@@ -214,6 +233,7 @@ impl Hyper {
                 prob_floor: self.prob_floor,
             },
             objective: self.objective.into(),
+            null_route: !self.no_null,
             seed: self.seed,
             checkpoint_every: self.checkpoint_every,
             log_every: self.log_every,
@@ -318,14 +338,87 @@ impl SynthArgs {
     }
 }
 
+/// The closed-loop world of `synth-bench` (see `failpatch_trainer::sim`).
+#[derive(Args, Clone)]
+struct SimArgs {
+    /// Output directory (the data, one run directory per ablation, synth_bench.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Tasks.
+    #[arg(long, default_value_t = 2)]
+    tasks: usize,
+    /// d.
+    #[arg(long, default_value_t = 16)]
+    hidden_dim: usize,
+    /// H.
+    #[arg(long, default_value_t = 4)]
+    horizon: usize,
+    /// A (also the width of the state).
+    #[arg(long, default_value_t = 4)]
+    action_dim: usize,
+    /// Demonstration episodes per task.
+    #[arg(long, default_value_t = 24)]
+    demos_per_task: usize,
+    /// Fraction of demonstration episodes that pass through the failure region (near 0:
+    /// demonstrations rarely show the failure states).
+    #[arg(long, default_value_t = 0.05)]
+    demo_failure_fraction: f64,
+    /// Deployment rollouts of the frozen policy per task (the H+ / H- data).
+    #[arg(long, default_value_t = 32)]
+    rollouts_per_task: usize,
+    /// Chunks per episode.
+    #[arg(long, default_value_t = 12)]
+    chunks_per_rollout: usize,
+    /// α, the action-relevant failure shift.
+    #[arg(long, default_value_t = 1.0)]
+    shift: f32,
+    /// β, the visible symptom of a commitment (invisible to the actions).
+    #[arg(long, default_value_t = 1.0)]
+    symptom: f32,
+    /// Largest onset error of the annotator labels, in chunks (manual-onset trains on exact onsets).
+    #[arg(long, default_value_t = 1)]
+    onset_jitter: usize,
+    /// Seed of the world and its data.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl SimArgs {
+    fn config(&self) -> SimConfig {
+        SimConfig {
+            tasks: self.tasks,
+            hidden_dim: self.hidden_dim,
+            horizon: self.horizon,
+            action_dim: self.action_dim,
+            demo_episodes_per_task: self.demos_per_task,
+            demo_failure_fraction: self.demo_failure_fraction,
+            rollouts_per_task: self.rollouts_per_task,
+            chunks: self.chunks_per_rollout,
+            shift: self.shift,
+            symptom: self.symptom,
+            onset_jitter: self.onset_jitter,
+            seed: self.seed,
+            ..SimConfig::default()
+        }
+    }
+}
+
 #[derive(Args)]
 struct SynthBenchArgs {
     #[command(flatten)]
-    synth: SynthArgs,
-    /// Which objective to train ("all": the four ablations in turn).
+    sim: SimArgs,
+    /// Which ablation to train ("all": every one in turn): demo-only, preserve, redirect,
+    /// trust, preserve-redirect, full, single-expert (one expert of K x d_e), no-null,
+    /// manual-onset (exact onsets instead of the annotator's).
     #[arg(long, default_value = "all")]
     ablation: String,
-    /// Optimiser steps per objective.
+    /// Closed-loop episodes per policy (the same seeded episodes for each).
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of the closed-loop episodes.
+    #[arg(long, default_value_t = 1)]
+    episode_seed: u64,
+    /// Optimiser steps per ablation.
     #[arg(long, default_value_t = 1500)]
     steps: usize,
     /// Warm-up steps with Null left out of the demo router target (1/6 of the run, as 5k of 30k).
@@ -343,12 +436,147 @@ struct SynthBenchArgs {
     /// K.
     #[arg(long, default_value_t = 8)]
     experts: usize,
-    /// d_e.
+    /// d_e (single-expert uses K x d_e).
     #[arg(long, default_value_t = 32)]
     expert_dim: usize,
     /// Training seed.
     #[arg(long, default_value_t = 0)]
     train_seed: u64,
+}
+
+/// The ablations of `synth-bench`, in order.
+const ABLATIONS: [&str; 9] = [
+    "demo-only",
+    "preserve",
+    "redirect",
+    "trust",
+    "preserve-redirect",
+    "full",
+    "single-expert",
+    "no-null",
+    "manual-onset",
+];
+
+#[derive(Args)]
+struct SpeedArgs {
+    /// d.
+    #[arg(long, default_value_t = 1024)]
+    hidden_dim: usize,
+    /// d_e.
+    #[arg(long, default_value_t = 704)]
+    expert_dim: usize,
+    /// K.
+    #[arg(long, default_value_t = 8)]
+    experts: usize,
+    /// H.
+    #[arg(long, default_value_t = 50)]
+    horizon: usize,
+    /// A.
+    #[arg(long, default_value_t = 32)]
+    action_dim: usize,
+    /// Global batch (split 2:1:1).
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Timed steps (after one untimed step).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Steps of the run to project (the paper: 30k).
+    #[arg(long, default_value_t = 30_000)]
+    run_steps: usize,
+    /// Train on the first CUDA GPU (needs the `cuda` build feature).
+    #[arg(long)]
+    cuda: bool,
+}
+
+fn train_speed(args: &SpeedArgs) -> CliResult {
+    use failpatch::reb::Rng;
+    let device = if args.cuda {
+        Device::new_cuda(0)?
+    } else {
+        Device::Cpu
+    };
+    let (h, d, a) = (args.horizon, args.hidden_dim, args.action_dim);
+    let mut rng = Rng::new(5);
+    let mut normals = |n: usize, std: f32| (0..n).map(|_| std * rng.normal()).collect::<Vec<f32>>();
+    let demos_n = 64;
+    let demos = DemoSet {
+        horizon: h,
+        hidden_dim: d,
+        action_dim: a,
+        hidden: normals(demos_n * h * d, 1.0),
+        target: normals(demos_n * h * a, 1.0),
+        task: vec![0; demos_n],
+        source_chunk: (0..demos_n).collect(),
+        flow_time: Vec::new(),
+    };
+    let (rollouts_n, chunks) = (16, 4);
+    let rollouts = RolloutSet {
+        horizon: h,
+        hidden_dim: d,
+        hidden: normals(rollouts_n * chunks * h * d, 1.0),
+        chunk_rollout: (0..rollouts_n * chunks).map(|i| i / chunks).collect(),
+        chunk_index: (0..rollouts_n * chunks).map(|i| i % chunks).collect(),
+        rollout_task: vec![0; rollouts_n],
+        rollout_success: (0..rollouts_n).map(|r| r % 2 == 0).collect(),
+    };
+    let labels = Labels::new(
+        (0..rollouts_n)
+            .map(|r| failpatch_trainer::data::RolloutLabel {
+                rollout: r,
+                success: r % 2 == 0,
+                reliable_success: (r % 2 == 0).then_some(true),
+                failure_onset_chunk: (r % 2 == 1).then_some(1),
+                confidence: 1.0,
+                failure_type: String::new(),
+                notes: String::new(),
+            })
+            .collect(),
+    );
+    let projection = FrozenProjection {
+        action_dim: a,
+        hidden_dim: d,
+        weight: normals(a * d, 1.0 / (d as f32).sqrt()),
+        bias: vec![0.0; a],
+    };
+    let prepared = prep::prepare(&rollouts, &labels, 20)?;
+    let data = TrainData {
+        demos: &demos,
+        rollouts: &rollouts,
+        prepared: &prepared,
+        projection: &projection,
+    };
+    let config = |steps: usize| TrainConfig {
+        experts: args.experts,
+        expert_dim: args.expert_dim,
+        steps,
+        batch: args.batch,
+        demo_null_off_steps: 0,
+        checkpoint_every: 0,
+        log_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    // One untimed step (allocation, kernel selection), then the timed ones.
+    train::train(&data, &config(1), &device, None)?;
+    let started = std::time::Instant::now();
+    train::train(&data, &config(args.steps + 1), &device, None)?;
+    let total = started.elapsed().as_secs_f64();
+    // The second run includes one step's worth of set-up again: subtract the first.
+    let started = std::time::Instant::now();
+    train::train(&data, &config(1), &device, None)?;
+    let one = started.elapsed().as_secs_f64();
+    let per_step = ((total - one) / args.steps as f64).max(1e-9);
+    println!(
+        "train speed: d {d}, d_e {}, K {}, H {h}, A {a}, batch {} on {}: {:.3} s/step, {:.3} steps/s; {} steps: {:.1} h",
+        args.expert_dim,
+        args.experts,
+        args.batch,
+        if args.cuda { "cuda:0" } else { "CPU" },
+        per_step,
+        1.0 / per_step,
+        args.run_steps,
+        per_step * args.run_steps as f64 / 3600.0
+    );
+    Ok(())
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -386,6 +614,22 @@ struct CacheArgs {
     /// Seed of the noise and flow times.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Demonstrations: (t, noise) draws cached per chunk; training draws one of them afresh
+    /// at every step (about 200 KB per draw at H 50, d 1024).
+    #[arg(long, default_value_t = failpatch_trainer::cache::DEFAULT_DRAWS)]
+    draws: usize,
+    /// Demonstrations: flow times from pi0.5's training distribution
+    /// (0.999 Beta(1.5, 1) + 0.001) or from the N inference grid points.
+    #[arg(long, value_enum, default_value = "beta")]
+    flow_time: FlowTimeArg,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum FlowTimeArg {
+    /// t = 0.999 Beta(1.5, 1) + 0.001 (openpi / LeRobot pi0.5 training).
+    Beta,
+    /// t = 1 - i/N, i uniform in 0..N.
+    Grid,
 }
 
 #[derive(Args)]
@@ -419,6 +663,11 @@ fn cache(args: &CacheArgs) -> CliResult {
         },
         step: args.step,
         seed: args.seed,
+        draws: args.draws,
+        flow_time: match args.flow_time {
+            FlowTimeArg::Beta => cache::FlowTime::Beta,
+            FlowTimeArg::Grid => cache::FlowTime::Grid,
+        },
         progress: true,
     };
     let backend = match args.backend {
@@ -449,7 +698,7 @@ fn trace(args: &TraceArgs) -> CliResult {
         let reliable = labels
             .rollouts
             .iter()
-            .find(|l| l.reliable_success)
+            .find(|l| l.is_reliable())
             .map(|l| l.rollout);
         failed.chain(reliable).collect()
     } else {
@@ -491,7 +740,8 @@ fn trace(args: &TraceArgs) -> CliResult {
             "rollout {r}, task {task}, {}",
             match label.failure_onset_chunk {
                 Some(c) => format!("failed, onset chunk {c}"),
-                None if label.reliable_success => "reliable success".to_string(),
+                None if label.is_reliable() => "reliable success".to_string(),
+                None if !label.success => "failed, onset not labelled".to_string(),
                 None => "success (not reliable)".to_string(),
             }
         );
@@ -565,11 +815,12 @@ fn run(command: Command) -> CliResult {
             let data = load(&args.data)?;
             let prepared = prep::prepare(&data.rollouts, &data.labels, config.knn)?;
             eprintln!(
-                "prepared: {} H+ chunks, {} H- chunks ({} without a prototype), {} unreliable",
+                "prepared: {} H+ chunks, {} H- chunks ({} without a prototype), {} unreliable, {} failed rollouts without an onset (left out)",
                 prepared.plus.len(),
                 prepared.minus.len(),
                 prepared.minus_without_prototype,
-                prepared.unreliable
+                prepared.unreliable,
+                prepared.failures_without_onset
             );
             let outcome = train::train(
                 &TrainData {
@@ -618,6 +869,7 @@ fn run(command: Command) -> CliResult {
         }
         Command::SynthBench(args) => synth_bench(&args),
         Command::Cache(args) => cache(&args),
+        Command::TrainSpeed(args) => train_speed(&args),
         Command::Trace(args) => trace(&args),
         Command::Annotate { command } => failpatch_trainer::annotate::run(command),
         Command::Probe(args) => failpatch_trainer::probe::run(&args),
@@ -650,19 +902,28 @@ fn write_json(path: &Path, value: &serde_json::Value) -> CliResult {
 }
 
 fn synth_bench(args: &SynthBenchArgs) -> CliResult {
-    let objectives: Vec<Objective> = match args.ablation.as_str() {
-        "all" => Objective::ALL.to_vec(),
-        name => vec![Objective::ALL
-            .into_iter()
-            .find(|o| o.name() == name)
-            .ok_or_else(|| {
-                format!("--ablation {name}: expected demo-only, preserve, redirect, full or all")
-            })?],
+    use failpatch_trainer::sim::{self, ClosedLoopReport};
+    let chosen: Vec<&str> = match args.ablation.as_str() {
+        "all" => ABLATIONS.to_vec(),
+        name => vec![*ABLATIONS.iter().find(|a| **a == name).ok_or_else(|| {
+            format!(
+                "--ablation {name}: expected one of {} or all",
+                ABLATIONS.join(", ")
+            )
+        })?],
     };
-    let world = SynthWorld::new(args.synth.config());
-    world.write(&args.synth.out)?;
-    let (train_split, test_split) = (world.split(0), world.split(1));
-    let config = TrainConfig {
+    let sim_config = args.sim.config();
+    if sim_config.action_dim > sim_config.hidden_dim || sim_config.chunks < 2 {
+        return Err(format!(
+            "the closed-loop world needs --action-dim <= --hidden-dim (the state enters the hidden states through W_v's pseudo-inverse) and at least 2 chunks; got A = {}, d = {}, {} chunks",
+            sim_config.action_dim, sim_config.hidden_dim, sim_config.chunks
+        )
+        .into());
+    }
+    let world = sim::SimWorld::new(sim_config);
+    world.write(&args.sim.out)?;
+    let (train_split, test_split) = (world.data(0), world.data(1));
+    let base_config = TrainConfig {
         experts: args.experts,
         expert_dim: args.expert_dim,
         steps: args.steps,
@@ -675,38 +936,90 @@ fn synth_bench(args: &SynthBenchArgs) -> CliResult {
         log_every: 10,
         ..TrainConfig::default()
     };
-    let prepared = prep::prepare(&train_split.rollouts, &train_split.labels, config.knn)?;
-    let test_prepared = prep::prepare(&test_split.rollouts, &test_split.labels, config.knn)?;
+    let knn = base_config.knn;
+    let annotated = prep::prepare(&train_split.rollouts, &train_split.annotator_labels, knn)?;
+    let manual = prep::prepare(&train_split.rollouts, &train_split.labels, knn)?;
+    let test_prepared = prep::prepare(&test_split.rollouts, &test_split.labels, knn)?;
+    let region_demos = train_split
+        .demo_failure_region
+        .iter()
+        .filter(|&&b| b)
+        .count();
+    eprintln!(
+        "training data: {} demo chunks ({region_demos} in the failure region), {} rollouts ({} failed), {} H+ / {} H- chunks (annotator labels)",
+        train_split.demos.len(),
+        train_split.rollouts.num_rollouts(),
+        train_split.rollouts.rollout_success.iter().filter(|&&s| !s).count(),
+        annotated.plus.len(),
+        annotated.minus.len()
+    );
+    let base = sim::evaluate_closed_loop(&world, None, args.episodes, args.episode_seed)?;
     let mut results = serde_json::Map::new();
-    for objective in objectives {
-        let dir = args.synth.out.join(format!("run-{}", objective.name()));
-        let config = TrainConfig {
-            objective,
-            ..config.clone()
-        };
+    results.insert("base".into(), serde_json::to_value(&base)?);
+    let mut table: Vec<(String, ClosedLoopReport)> = vec![("base".into(), base)];
+    for name in chosen {
+        let dir = args.sim.out.join(format!("run-{name}"));
+        let mut config = base_config.clone();
+        let mut prepared = &annotated;
+        match name {
+            "single-expert" => {
+                config.experts = 1;
+                config.expert_dim = args.experts * args.expert_dim;
+            }
+            "no-null" => config.null_route = false,
+            "manual-onset" => prepared = &manual,
+            objective => {
+                config.objective =
+                    Objective::from_name(objective).expect("ABLATIONS names an objective here")
+            }
+        }
         train::train(
             &TrainData {
                 demos: &train_split.demos,
                 rollouts: &train_split.rollouts,
-                prepared: &prepared,
+                prepared,
                 projection: &world.projection,
             },
             &config,
             &Device::Cpu,
             Some(&dir),
         )?;
+        let reb = dir.join("reb.safetensors");
         let report = eval::evaluate(
-            &dir.join("reb.safetensors"),
+            &reb,
             &world.projection,
             &test_split.demos,
             &test_split.rollouts,
             &test_prepared,
             Some(&test_split.demo_failure_region),
         )?;
-        print_report(objective.name(), &report);
-        results.insert(objective.name().to_string(), serde_json::to_value(&report)?);
+        print_report(name, &report);
+        let closed =
+            sim::evaluate_closed_loop(&world, Some(&reb), args.episodes, args.episode_seed)?;
+        let mut value = serde_json::to_value(&report)?;
+        value["closed_loop"] = serde_json::to_value(&closed)?;
+        results.insert(name.to_string(), value);
+        table.push((name.to_string(), closed));
     }
-    let path = args.synth.out.join("synth_bench.json");
+    println!(
+        "closed loop, {} seeded episodes per policy (same starts and noise for each):",
+        args.episodes
+    );
+    println!(
+        "{:<18} {:>8} {:>16} {:>16} {:>14} {:>16}",
+        "policy", "success", "committed: ok", "clear: ok", "nominal patch", "committed patch"
+    );
+    for (name, r) in &table {
+        println!(
+            "{name:<18} {:>8.2} {:>16} {:>16} {:>14.3} {:>16.3}",
+            r.success_rate,
+            format!("{}/{}", r.committed_successes, r.committed),
+            format!("{}/{}", r.uncommitted_successes, r.uncommitted),
+            r.nominal_intervention_rate,
+            r.committed_expert_rate
+        );
+    }
+    let path = args.sim.out.join("synth_bench.json");
     write_json(&path, &serde_json::Value::Object(results))?;
     println!("{}", path.display());
     Ok(())

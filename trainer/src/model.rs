@@ -5,12 +5,21 @@
 //! Shapes (docs/method.md): `Z` `[B, H, d]`; pooled `h = mean_t Z_t` `[B, d]`;
 //! `logits = LN(h) W_r^T + b_r` `[B, K+1]`; expert k: `dZ_k = s * W_down,k [SiLU(W_gate,k Z) * (W_up,k Z)]`
 //! on every row; `v = Z' W_v^T + b_v`.
+//!
+//! The experts' weights are stacked so the dense K-expert forward is one GEMM per
+//! projection: the gate and up projections of all experts are one `[K d_e, d]` matrix
+//! each (rows `(k-1) d_e .. k d_e` are expert k's), applied to all `B H` rows at once, and
+//! the down projections one batched `[K, d, d_e]` product.
 
 use crate::data::{self, DataError, FrozenProjection, Tensor as OutTensor};
 use candle_core::{DType, Device, Tensor, Var, D};
 use failpatch::reb::Rng;
 use std::collections::HashMap;
 use std::path::Path;
+
+/// Null-route bias written into the REB of a run without the Null route (its weight row is
+/// written as zeros): `p_0 = exp(-1e4 - max)` is 0 in f32, so Top-1 never picks route 0.
+pub const NO_NULL_BIAS: f32 = -1.0e4;
 
 /// Standard deviation of the router projection's initial weights.
 pub const ROUTER_INIT_STD: f32 = 0.02;
@@ -42,16 +51,6 @@ pub struct RebShape {
     pub action_dim: usize,
 }
 
-/// One SwiGLU expert's weights (`[d_e, d]`, `[d_e, d]`, `[d, d_e]`, PyTorch layout).
-pub struct Expert {
-    /// `W_gate`.
-    pub gate: Var,
-    /// `W_up`.
-    pub up: Var,
-    /// `W_down` (zero-initialised, so a fresh REB is the identity).
-    pub down: Var,
-}
-
 /// The trainable REB plus the frozen `W_v`.
 pub struct TrainableReb {
     /// Sizes.
@@ -64,8 +63,13 @@ pub struct TrainableReb {
     pub router_weight: Var,
     /// Router bias `[K+1]`.
     pub router_bias: Var,
-    /// Experts 1..=K (index 0 here is route 1).
-    pub experts: Vec<Expert>,
+    /// `W_gate` of experts 1..=K stacked, `[K d_e, d]` (PyTorch layout per expert).
+    pub gate: Var,
+    /// `W_up` of experts 1..=K stacked, `[K d_e, d]`.
+    pub up: Var,
+    /// `W_down` of experts 1..=K, `[K, d, d_e]` (zero-initialised, so a fresh REB is the
+    /// identity).
+    pub down: Var,
     /// Frozen `W_v` `[A, d]` (not trained).
     pub w_v: Tensor,
     /// Frozen `b_v` `[A]`.
@@ -76,6 +80,8 @@ pub struct TrainableReb {
     pub layer_norm_eps: f64,
     /// Residual scale s.
     pub residual_scale: f64,
+    /// Whether the Null route is on (see [`crate::train::TrainConfig::null_route`]).
+    pub null_route: bool,
     device: Device,
 }
 
@@ -106,15 +112,20 @@ impl TrainableReb {
         let router_weight = var(normals(&mut rng, (k + 1) * d, ROUTER_INIT_STD), &[k + 1, d])?;
         let router_bias = var(vec![0.0; k + 1], &[k + 1])?;
         let std = 1.0 / (d as f32).sqrt();
-        let experts = (0..k)
-            .map(|_| {
-                Ok(Expert {
-                    gate: var(normals(&mut rng, de * d, std), &[de, d])?,
-                    up: var(normals(&mut rng, de * d, std), &[de, d])?,
-                    down: var(vec![0.0; d * de], &[d, de])?,
-                })
-            })
-            .collect::<Result<Vec<_>, candle_core::Error>>()?;
+        // Expert by expert (gate, then up), as the weights were always drawn.
+        let (mut gate, mut up) = (
+            Vec::with_capacity(k * de * d),
+            Vec::with_capacity(k * de * d),
+        );
+        for _ in 0..k {
+            gate.extend(normals(&mut rng, de * d, std));
+            up.extend(normals(&mut rng, de * d, std));
+        }
+        let experts = [
+            var(gate, &[k * de, d])?,
+            var(up, &[k * de, d])?,
+            var(vec![0.0; k * d * de], &[k, d, de])?,
+        ];
         Self::assemble(
             shape,
             [norm_weight, norm_bias, router_weight, router_bias],
@@ -146,16 +157,21 @@ impl TrainableReb {
         check_projection(shape, projection)?;
         let (d, de) = (shape.hidden_dim, shape.expert_dim);
         let var = |values: &[f32], dims: &[usize]| Var::from_vec(values.to_vec(), dims, device);
-        let experts = (1..=shape.experts)
-            .filter_map(|r| weights.expert(r))
-            .map(|(gate, up, down)| {
-                Ok(Expert {
-                    gate: var(gate, &[de, d])?,
-                    up: var(up, &[de, d])?,
-                    down: var(down, &[d, de])?,
-                })
-            })
-            .collect::<Result<Vec<_>, candle_core::Error>>()?;
+        let (mut gate, mut up, mut down) = (Vec::new(), Vec::new(), Vec::new());
+        for r in 1..=shape.experts {
+            let (g, u, w) = weights.expert(r).ok_or_else(|| {
+                ModelError::Reb(format!("{}: expert {r} is missing", path.display()))
+            })?;
+            gate.extend_from_slice(g);
+            up.extend_from_slice(u);
+            down.extend_from_slice(w);
+        }
+        let k = shape.experts;
+        let experts = [
+            var(&gate, &[k * de, d])?,
+            var(&up, &[k * de, d])?,
+            var(&down, &[k, d, de])?,
+        ];
         let (norm_weight, norm_bias) = weights.router_norm();
         let (router_weight, router_bias) = weights.router_proj();
         let config = weights.config();
@@ -178,7 +194,7 @@ impl TrainableReb {
     fn assemble(
         shape: RebShape,
         [norm_weight, norm_bias, router_weight, router_bias]: [Var; 4],
-        experts: Vec<Expert>,
+        [gate, up, down]: [Var; 3],
         projection: &FrozenProjection,
         layer_norm_eps: f64,
         residual_scale: f64,
@@ -191,12 +207,15 @@ impl TrainableReb {
             norm_bias,
             router_weight,
             router_bias,
-            experts,
+            gate,
+            up,
+            down,
             w_v: Tensor::from_vec(projection.weight.clone(), (a, d), device)?,
             b_v: Tensor::from_vec(projection.bias.clone(), a, device)?,
             projection: projection.clone(),
             layer_norm_eps,
             residual_scale,
+            null_route: true,
             device: device.clone(),
         })
     }
@@ -214,9 +233,7 @@ impl TrainableReb {
             self.router_weight.clone(),
             self.router_bias.clone(),
         ];
-        for e in &self.experts {
-            vars.extend([e.gate.clone(), e.up.clone(), e.down.clone()]);
-        }
+        vars.extend([self.gate.clone(), self.up.clone(), self.down.clone()]);
         vars
     }
 
@@ -229,25 +246,43 @@ impl TrainableReb {
         let normed = normed
             .broadcast_mul(self.norm_weight.as_tensor())?
             .broadcast_add(self.norm_bias.as_tensor())?;
-        Ok(normed
+        let logits = normed
             .matmul(&self.router_weight.as_tensor().t()?)?
-            .broadcast_add(self.router_bias.as_tensor())?)
+            .broadcast_add(self.router_bias.as_tensor())?;
+        if self.null_route {
+            return Ok(logits);
+        }
+        // No Null route: its logit is a constant NO_NULL_BIAS (no gradient reaches row 0).
+        let b = logits.dim(0)?;
+        let null = Tensor::full(NO_NULL_BIAS, (b, 1), &self.device)?;
+        Ok(Tensor::cat(
+            &[null, logits.narrow(1, 1, self.shape.experts)?],
+            1,
+        )?)
     }
 
-    /// The scaled residuals `s * dZ_k` `[B, H, d]` of every expert k = 1..=K, applied to
-    /// every row of `z` `[B, H, d]`.
-    pub fn residuals(&self, z: &Tensor) -> Result<Vec<Tensor>, ModelError> {
+    /// The scaled residuals `s * dZ_k` of every expert k = 1..=K applied to every row of
+    /// `z` `[B, H, d]`, stacked: `[K, B, H, d]`. One GEMM for the gate projections of all
+    /// experts, one for the up projections, one batched GEMM for the down projections.
+    pub fn residuals_stacked(&self, z: &Tensor) -> Result<Tensor, ModelError> {
         let (b, h, d) = z.dims3()?;
+        let (k, de) = (self.shape.experts, self.shape.expert_dim);
         let rows = z.reshape((b * h, d))?;
-        self.experts
-            .iter()
-            .map(|e| {
-                let gate = rows.matmul(&e.gate.as_tensor().t()?)?;
-                let up = rows.matmul(&e.up.as_tensor().t()?)?;
-                let hidden = (candle_nn::ops::silu(&gate)? * up)?;
-                let delta = hidden.matmul(&e.down.as_tensor().t()?)?;
-                Ok((delta * self.residual_scale)?.reshape((b, h, d))?)
-            })
+        let gate = rows.matmul(&self.gate.as_tensor().t()?)?; // [B H, K d_e]
+        let up = rows.matmul(&self.up.as_tensor().t()?)?;
+        let hidden = (candle_nn::ops::silu(&gate)? * up)?
+            .reshape((b * h, k, de))?
+            .transpose(0, 1)?
+            .contiguous()?; // [K, B H, d_e]
+        let delta = hidden.matmul(&self.down.as_tensor().transpose(1, 2)?)?; // [K, B H, d]
+        Ok((delta * self.residual_scale)?.reshape((k, b, h, d))?)
+    }
+
+    /// The residuals of [`TrainableReb::residuals_stacked`], one `[B, H, d]` per expert.
+    pub fn residuals(&self, z: &Tensor) -> Result<Vec<Tensor>, ModelError> {
+        let stacked = self.residuals_stacked(z)?;
+        (0..self.shape.experts)
+            .map(|k| Ok(stacked.get(k)?))
             .collect()
     }
 
@@ -275,6 +310,12 @@ impl TrainableReb {
             experts: k,
             action_dim: a,
         } = self.shape;
+        let (mut router_weight, mut router_bias) =
+            (values(&self.router_weight)?, values(&self.router_bias)?);
+        if !self.null_route {
+            router_weight[..d].iter_mut().for_each(|w| *w = 0.0);
+            router_bias[0] = NO_NULL_BIAS;
+        }
         let mut owned: Vec<(String, Vec<usize>, Vec<f32>)> = vec![
             (
                 "router.norm.weight".into(),
@@ -282,33 +323,27 @@ impl TrainableReb {
                 values(&self.norm_weight)?,
             ),
             ("router.norm.bias".into(), vec![d], values(&self.norm_bias)?),
-            (
-                "router.proj.weight".into(),
-                vec![k + 1, d],
-                values(&self.router_weight)?,
-            ),
-            (
-                "router.proj.bias".into(),
-                vec![k + 1],
-                values(&self.router_bias)?,
-            ),
+            ("router.proj.weight".into(), vec![k + 1, d], router_weight),
+            ("router.proj.bias".into(), vec![k + 1], router_bias),
         ];
-        for (i, e) in self.experts.iter().enumerate() {
+        let (gate, up, down) = (values(&self.gate)?, values(&self.up)?, values(&self.down)?);
+        let n = de * d;
+        for i in 0..k {
             let r = i + 1;
             owned.push((
                 format!("experts.{r}.gate.weight"),
                 vec![de, d],
-                values(&e.gate)?,
+                gate[i * n..(i + 1) * n].to_vec(),
             ));
             owned.push((
                 format!("experts.{r}.up.weight"),
                 vec![de, d],
-                values(&e.up)?,
+                up[i * n..(i + 1) * n].to_vec(),
             ));
             owned.push((
                 format!("experts.{r}.down.weight"),
                 vec![d, de],
-                values(&e.down)?,
+                down[i * n..(i + 1) * n].to_vec(),
             ));
         }
         owned.push((
