@@ -263,7 +263,7 @@ enum DtypeArg {
 }
 
 /// The subcommands the `failpatch-trainer` binary provides.
-const TRAINER_COMMANDS: [&str; 8] = [
+const TRAINER_COMMANDS: [&str; 9] = [
     "train",
     "evaluate",
     "synth",
@@ -272,6 +272,7 @@ const TRAINER_COMMANDS: [&str; 8] = [
     "probe",
     "trace",
     "cache",
+    "train-speed",
 ];
 
 /// Runs `failpatch-trainer ARGS...` in place of this process (Unix `exec`: same stdio,
