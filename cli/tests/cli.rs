@@ -460,3 +460,167 @@ fn bench_shm_roundtrip_writes_json_with_both_transports() {
         assert!(row["n"].as_u64() > Some(0), "{row}");
     }
 }
+
+/// `run --image --state --task` on a version-2 policy equals `run --obs` on the tensors
+/// LeRobot 0.4.4's own processors made from the same frame, state and task
+/// (runtime/tests/data/lerobot_pi05, written by tests/reference/lerobot_preprocess.py).
+#[test]
+fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
+    use failpatch_testkit::lerobot_fixture::write_raw_test_policy;
+    use safetensors::tensor::TensorView;
+    let dir = tempfile::tempdir().unwrap();
+    let policy = dir.path().join("policy");
+    let v1_dir = dir.path().join("v1");
+    failpatch_testkit::write_test_policy(&v1_dir, &failpatch_testkit::TestPolicyOptions::small())
+        .unwrap();
+    let case = write_raw_test_policy(&policy, 0).unwrap();
+    let camera = case.camera.clone();
+    let png_path = dir.path().join("front.png");
+    let mut enc = png::Encoder::new(
+        std::fs::File::create(&png_path).unwrap(),
+        case.width as u32,
+        case.height as u32,
+    );
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&case.frame)
+        .unwrap();
+    let state: Vec<String> = case.state.iter().map(|v| v.to_string()).collect();
+    let task = case.task.as_str();
+    let obs_path = dir.path().join("obs.safetensors");
+    let views = case.lerobot.iter().map(|(name, dtype, shape, data)| {
+        (
+            name.as_str(),
+            TensorView::new(*dtype, shape.clone(), data).unwrap(),
+        )
+    });
+    safetensors::serialize_to_file(views, None, &obs_path).unwrap();
+
+    let image_arg = format!("{camera}={}", path(&png_path));
+    let state_arg = state.join(",");
+    let run_raw = |task: &str, out: &Path| {
+        let o = failpatch(&[
+            "run",
+            "--policy",
+            path(&policy),
+            "--image",
+            &image_arg,
+            "--state",
+            &state_arg,
+            "--task",
+            task,
+            "--seed",
+            "3",
+            "--out",
+            path(out),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let actions = |p: &Path| {
+        failpatch::tensor_file::read_f32(p, "actions")
+            .unwrap()
+            .values
+    };
+    let (raw_out, lr_out, other_out) = (
+        dir.path().join("raw.st"),
+        dir.path().join("lr.st"),
+        dir.path().join("other.st"),
+    );
+    run_raw(task, &raw_out);
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--obs",
+        path(&obs_path),
+        "--seed",
+        "3",
+        "--out",
+        path(&lr_out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_raw("open the drawer", &other_out);
+    let (ours, lerobot, other) = (actions(&raw_out), actions(&lr_out), actions(&other_out));
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let d = max_diff(&ours, &lerobot);
+    let task_effect = max_diff(&other, &lerobot);
+    println!("raw path vs LeRobot tensors: max |d actions| = {d:e}; another task: {task_effect:e}");
+    assert!(
+        d <= 1e-4,
+        "raw path vs LeRobot's tensors: max |d actions| = {d}"
+    );
+    assert!(
+        task_effect > 100.0 * 1e-4,
+        "another task moves the actions by only {task_effect}"
+    );
+
+    // Bad raw inputs: one line naming the input.
+    let rgba = dir.path().join("rgba.png");
+    let mut enc = png::Encoder::new(std::fs::File::create(&rgba).unwrap(), 4, 4);
+    enc.set_color(png::ColorType::Rgba);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&[9u8; 64])
+        .unwrap();
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--image",
+        &format!("{camera}={}", path(&rgba)),
+        "--state",
+        &state_arg,
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, "4 channels");
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--state",
+        &state_arg,
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, &format!("camera `{camera}` is missing"));
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&policy),
+        "--image",
+        &image_arg,
+        "--state",
+        "1,2",
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, "2 values, the policy expects 6");
+    let o = failpatch(&[
+        "run",
+        "--policy",
+        path(&v1_dir),
+        "--image",
+        &image_arg,
+        "--state",
+        &state_arg,
+        "--task",
+        task,
+        "--out",
+        path(&raw_out),
+    ]);
+    assert_fails_with(&o, "declares no `preprocess` stage");
+}

@@ -15,6 +15,7 @@ pub use crate::export::{Observation, ObservationError, TensorData};
 
 use crate::backend::{self, BackendError, BackendKind, BackendSpec, PolicyBackend, TIMESTEP, X_T};
 use crate::kernels::{Kernel, PackedMatrix};
+use crate::preprocess::{PreprocessError, Preprocessor};
 use crate::reb::{PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Reb, MAX_ROUTES};
 use graph::{GraphError, LiftedProjection};
 use std::path::{Path, PathBuf};
@@ -415,6 +416,12 @@ impl Policy {
         &self.dir
     }
 
+    /// The raw-input stage the manifest declares (version 2 `preprocess`): camera frames,
+    /// state and task to this policy's observation tensors.
+    pub fn preprocessor(&self) -> Result<Preprocessor, PreprocessError> {
+        Preprocessor::new(&self.dir, &self.manifest)
+    }
+
     /// The backend's name.
     pub fn backend_name(&self) -> &str {
         self.backend.name()
@@ -531,7 +538,7 @@ impl Policy {
             for &j in robot {
                 let x = row[j];
                 chunk.actions.push(match (m.q01.get(j), m.q99.get(j)) {
-                    (Some(&lo), Some(&hi)) => (x + 1.0) / 2.0 * (hi - lo + 1e-6) + lo,
+                    (Some(&lo), Some(&hi)) => m.norm_formula.apply(x, lo, hi),
                     _ => x,
                 });
             }
