@@ -17,8 +17,10 @@ safetensors, and openpi's transformers_replace files):
    one camera missing, a state, a task), then PI05Pytorch.sample_actions(..., noise) and
    PI05Policy.predict_action_chunk + the postprocessor.
 4. Runs prefix.onnx / step.onnx in onnxruntime with the contract-2 Euler loop on the same
-   preprocessed tensors and noise, and (with --failpatch) `failpatch run` on a version-1
-   copy of the export with --backend tract and ort.
+   preprocessed tensors and noise, and (with --failpatch) `failpatch run --obs` on the
+   export with --backend tract and ort, and `failpatch run --image --state --task` from the
+   raw uint8 frames (PNG), the state in robot units and the task string, whose unnormalised
+   actions are compared with LeRobot's postprocessor output.
 5. Rebuilds the graph inputs from the raw observation with only policy.json's
    `preprocess` recipe (numpy + tokenizers) and checks they equal LeRobot's.
 Prints max abs / max relative error (elementwise with |ref| floored at 1e-3, and max abs over
@@ -149,17 +151,22 @@ def make_processors(cfg, stats, tok_path):
 
 def raw_observation(seed, missing):
     """Cameras 0..2 (one at 180x256, resized with padding) less camera `missing` (LeRobot
-    feeds a -1 image with a false mask for it), a state partly outside [q01, q99], a task."""
+    feeds a -1 image with a false mask for it), a state partly outside [q01, q99], a task.
+    Frames are uint8 HWC as a camera gives them (returned in `frames`); the observation
+    holds them as LeRobot's robot path does (prepare_observation_for_inference:
+    float32 / 255, CHW)."""
     import torch
     g = torch.Generator().manual_seed(seed + 2)
-    raw = {CAMERAS[0]: torch.rand(3, 224, 224, generator=g),
-           CAMERAS[1]: torch.rand(3, 180, 256, generator=g),
-           CAMERAS[2]: torch.rand(3, 224, 224, generator=g),
-           "observation.state": (torch.rand(STATE_DIM, generator=g) * 4 - 2),
-           "task": TASK}
+    frames = {CAMERAS[0]: torch.randint(0, 256, (224, 224, 3), generator=g, dtype=torch.uint8),
+              CAMERAS[1]: torch.randint(0, 256, (180, 256, 3), generator=g, dtype=torch.uint8),
+              CAMERAS[2]: torch.randint(0, 256, (224, 224, 3), generator=g, dtype=torch.uint8)}
+    raw = {k: (v.type(torch.float32) / 255).permute(2, 0, 1).contiguous() for k, v in frames.items()}
+    raw["observation.state"] = torch.rand(STATE_DIM, generator=g) * 4 - 2
+    raw["task"] = TASK
     if missing is not None and missing >= 0:
         del raw[CAMERAS[missing]]
-    return raw
+        del frames[CAMERAS[missing]]
+    return raw, frames
 
 
 def err(a, b):
@@ -272,6 +279,8 @@ def main():
     cmd = [sys.executable, "-m", "failpatch.export", "lerobot", "--policy", str(ckpt),
            "--out", str(out), "--tokenizer", str(tok_path), "--openpi-src", a.openpi_src,
            "--arch", str(arch_file)]
+    if a.missing_camera is not None and a.missing_camera >= 0:
+        cmd += ["--optional-camera", CAMERAS[a.missing_camera]]
     print("$", " ".join(cmd))
     env = dict(os.environ, PYTHONPATH=str(REPO / "python"))
     t0 = time.perf_counter()
@@ -280,7 +289,7 @@ def main():
     man = json.loads((out / "policy.json").read_text())
 
     # LeRobot reference ------------------------------------------------------------------
-    raw = raw_observation(a.seed, a.missing_camera)
+    raw, frames = raw_observation(a.seed, a.missing_camera)
     batch = pre(dict(raw))
     images, img_masks = policy._preprocess_images(batch)
     tokens = batch["observation.language.tokens"]
@@ -326,17 +335,11 @@ def main():
                                                  "libonnxruntime.so*")))
             if libs:
                 os.environ["ORT_DYLIB_PATH"] = libs[-1]
-        v1 = work / "export_v1"
-        v1.mkdir()
-        for f in os.listdir(out):
-            if f != "policy.json":
-                os.symlink(out / f, v1 / f)
-        M.write_manifest(v1, M.to_version1(man))
         save_file(inputs, str(work / "obs.safetensors"))
         save_file({"noise": noise.numpy()}, str(work / "noise.safetensors"))
         for backend in ("tract", "ort"):
             res = work / f"run_{backend}.safetensors"
-            cmd = [a.failpatch, "run", "--policy", str(v1), "--obs", str(work / "obs.safetensors"),
+            cmd = [a.failpatch, "run", "--policy", str(out), "--obs", str(work / "obs.safetensors"),
                    "--noise", str(work / "noise.safetensors"), "--backend", backend,
                    "--out", str(res)]
             print("$", " ".join(cmd))
@@ -349,6 +352,39 @@ def main():
                 results[f"failpatch run {backend}"] = (None, secs)
                 continue
             results[f"failpatch run {backend}"] = (load_file(str(res))["actions_normalized"], secs)
+
+        # From raw inputs on the version-2 export itself: PNG frames, the state in robot
+        # units, the task; the runtime's preprocessing and unnormalisation, against
+        # LeRobot's whole path (its processors, predict_action_chunk, its postprocessor).
+        from PIL import Image
+        image_args = []
+        for cam, fr in frames.items():
+            png = work / f"{cam}.png"
+            Image.fromarray(fr.numpy(), "RGB").save(png)
+            image_args += ["--image", f"{cam}={png}"]
+        state = ",".join(repr(float(v)) for v in raw["observation.state"].numpy().astype(np.float32))
+        for backend in ("tract", "ort"):
+            res = work / f"raw_{backend}.safetensors"
+            cmd = [a.failpatch, "run", "--policy", str(out), *image_args, "--state", state,
+                   "--task", raw["task"], "--noise", str(work / "noise.safetensors"),
+                   "--backend", backend, "--out", str(res)]
+            print("$", " ".join(cmd).replace("\n", "\\n"))
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            secs = time.perf_counter() - t0
+            name = f"failpatch run {backend}, raw inputs"
+            if p.returncode != 0:
+                print(f"{name} failed: {p.stderr.strip()[:600]}")
+                results[name] = (None, secs)
+                continue
+            got = load_file(str(res))
+            results[name] = (got["actions_normalized"], secs)
+            ra, rr, rn = err(got["actions"], robot_ref)
+            print(f"{name}: robot actions (the runtime's unnormalisation) vs LeRobot's "
+                  f"postprocessor: max abs {ra:.2e}, max rel {rr:.2e}, abs/max|ref| {rn:.2e}")
+            raw_robot_ok = ra <= a.tol * max(1.0, float(np.abs(robot_ref).max()))
+            if not raw_robot_ok:
+                results[name] = (None, secs)
 
     print(f"\nchunk [H={H}, A={A}], {man['num_steps']} steps; reference: "
           "PI05Pytorch.sample_actions (LeRobot, torch f32)")

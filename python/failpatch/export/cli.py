@@ -12,6 +12,7 @@ a checkpoint built with failpatch.export.lerobot_pi05.architecture_override.
 """
 import argparse
 import json
+import os
 import sys
 
 
@@ -34,7 +35,27 @@ def _lerobot(a):
     with X.architecture_override(spec):
         X.export_lerobot_pi05(a.policy, a.out, tokenizer=a.tokenizer, pad_token=a.pad_token,
                               log=lambda s: print(s, file=sys.stderr))
+    if a.optional_camera:
+        mark_optional(a.out, a.optional_camera)
     return 0
+
+
+def mark_optional(out_dir, cameras):
+    """Marks `cameras` optional in the export's preprocess recipe: the runtime then feeds a
+    missing one as LeRobot does (an image of -1, a false mask) instead of refusing it."""
+    from . import manifest as M
+    path = os.path.join(out_dir, "policy.json")
+    with open(path) as f:
+        man = json.load(f)
+    keys = [im["key"] for im in man["preprocess"]["images"]]
+    for cam in cameras:
+        if cam not in keys:
+            raise ValueError(f"--optional-camera {cam}: the checkpoint's cameras are {keys}")
+    if set(keys) <= set(cameras):
+        raise ValueError("at least one camera must stay required (LeRobot refuses a batch without images)")
+    for im in man["preprocess"]["images"]:
+        im["optional"] = im["key"] in cameras
+    M.write_manifest(out_dir, man)
 
 
 def main(argv=None):
@@ -47,6 +68,9 @@ def main(argv=None):
     lr.add_argument("--pad-token", help="pad token (default: the tokenizer's padding or <pad>)")
     lr.add_argument("--openpi-src", help="openpi checkout (for its transformers_replace files)")
     lr.add_argument("--arch", help="JSON architecture override (tiny test models)")
+    lr.add_argument("--optional-camera", action="append", default=[], metavar="KEY",
+                    help="a camera the robot may not give (fed as LeRobot feeds a missing one); "
+                         "repeatable; by default every camera is required")
     a = ap.parse_args(argv)
     try:
         return _lerobot(a)
