@@ -145,7 +145,15 @@ impl Graph {
             .map_err(|e| load_err(graph, e))?
             .with_intra_threads(threads)
             .map_err(|e| load_err(graph, e))?;
-        // A model from memory has no directory: hand ONNX Runtime its external data files.
+        // External data (exports over 2 GB): an uncut graph loads from its file, and ONNX
+        // Runtime reads the data beside it itself; a cut one comes from memory, which has
+        // no directory, so it is handed the data files.
+        if !graph.external_data.is_empty() && !graph.cut {
+            let session = builder
+                .commit_from_file(&graph.path)
+                .map_err(|e| load_err(graph, e))?;
+            return Self::with_session(graph, session, observation, spec);
+        }
         for location in &graph.external_data {
             let path = graph.dir().join(location);
             let bytes = std::fs::read(&path)
@@ -157,6 +165,16 @@ impl Graph {
         let session = builder
             .commit_from_memory(&graph.bytes)
             .map_err(|e| load_err(graph, e))?;
+        Self::with_session(graph, session, observation, spec)
+    }
+
+    /// Matches the session's inputs to their feeds.
+    fn with_session(
+        graph: &PreparedGraph,
+        session: Session,
+        observation: bool,
+        spec: &BackendSpec,
+    ) -> Result<Self, BackendError> {
         let mut feeds = Vec::new();
         for input in session.inputs() {
             let name = input.name().to_string();

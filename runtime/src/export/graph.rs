@@ -78,6 +78,9 @@ pub struct PreparedGraph {
     /// the model, relative to its directory), each once; empty for a self-contained model.
     /// Models over protobuf's 2 GB limit are exported this way.
     pub external_data: Vec<String>,
+    /// Whether `bytes` differ from the file in what they compute (the step graph was cut
+    /// before `action_out_proj`): a backend may load an unchanged graph from `path`.
+    pub cut: bool,
 }
 
 impl PreparedGraph {
@@ -181,7 +184,7 @@ fn inline_external_data(
 
 /// A whole graph, unchanged (the prefix).
 pub fn prepare(path: &Path, model: pb::ModelProto) -> PreparedGraph {
-    finish(path, model)
+    finish(path, model, false)
 }
 
 /// The step graph, cut so its only output is Z; returns it, Z's name, and `W_v`/`b_v`
@@ -231,7 +234,8 @@ pub fn prepare_step(
     } else {
         None
     };
-    if !graph.output.iter().any(|o| o.name == hidden) || graph.output.len() > 1 {
+    let cut = !graph.output.iter().any(|o| o.name == hidden) || graph.output.len() > 1;
+    if cut {
         let info = graph
             .output
             .iter()
@@ -242,10 +246,10 @@ pub fn prepare_step(
         graph.output = vec![info];
     }
     prune(graph);
-    Ok((finish(path, model), hidden, lifted))
+    Ok((finish(path, model, cut), hidden, lifted))
 }
 
-fn finish(path: &Path, model: pb::ModelProto) -> PreparedGraph {
+fn finish(path: &Path, model: pb::ModelProto, cut: bool) -> PreparedGraph {
     let graph = model.graph.clone().unwrap_or_default();
     let initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
     let inputs = graph
@@ -293,6 +297,7 @@ fn finish(path: &Path, model: pb::ModelProto) -> PreparedGraph {
         inputs,
         bytes: model.encode_to_vec(),
         external_data,
+        cut,
     }
 }
 
