@@ -136,7 +136,14 @@ def stage_build(a, work):
     pre, post = C.make_processors(cfg, stats, tok)
     pre.save_pretrained(str(ckpt))
     post.save_pretrained(str(ckpt))
-    raw = C.raw_observation(a.seed, 2)
+    raw, frames = C.raw_observation(a.seed, 2)
+    # The raw inputs as a robot gives them, for `failpatch run --image --state --task`.
+    from PIL import Image
+    for cam, fr in frames.items():
+        Image.fromarray(fr.numpy(), "RGB").save(work / f"{cam}.png")
+    (work / "raw.json").write_text(json.dumps({
+        "cameras": list(frames), "task": raw["task"],
+        "state": [float(v) for v in raw["observation.state"].numpy().astype(np.float32)]}))
     batch = pre(dict(raw))
     images, img_masks = policy._preprocess_images(batch)
     tokens = batch["observation.language.tokens"]

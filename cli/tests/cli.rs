@@ -569,58 +569,24 @@ fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
         .unwrap()
         .write_image_data(&[9u8; 64])
         .unwrap();
-    let o = failpatch(&[
-        "run",
-        "--policy",
-        path(&policy),
-        "--image",
-        &format!("{camera}={}", path(&rgba)),
-        "--state",
-        &state_arg,
-        "--task",
-        task,
-        "--out",
-        path(&raw_out),
-    ]);
-    assert_fails_with(&o, "4 channels");
-    let o = failpatch(&[
-        "run",
-        "--policy",
-        path(&policy),
-        "--state",
-        &state_arg,
-        "--task",
-        task,
-        "--out",
-        path(&raw_out),
-    ]);
-    assert_fails_with(&o, &format!("camera `{camera}` is missing"));
-    let o = failpatch(&[
-        "run",
-        "--policy",
-        path(&policy),
-        "--image",
-        &image_arg,
-        "--state",
-        "1,2",
-        "--task",
-        task,
-        "--out",
-        path(&raw_out),
-    ]);
-    assert_fails_with(&o, "2 values, the policy expects 6");
-    let o = failpatch(&[
-        "run",
-        "--policy",
-        path(&v1_dir),
-        "--image",
-        &image_arg,
-        "--state",
-        &state_arg,
-        "--task",
-        task,
-        "--out",
-        path(&raw_out),
-    ]);
+    let rgba_arg = format!("{camera}={}", path(&rgba));
+    let run_bad = |policy: &Path, image: Option<&str>, state: &str| {
+        let mut args = vec!["run", "--policy", path(policy)];
+        if let Some(image) = image {
+            args.extend(["--image", image]);
+        }
+        args.extend(["--state", state, "--task", task, "--out", path(&raw_out)]);
+        failpatch(&args)
+    };
+    assert_fails_with(&run_bad(&policy, Some(&rgba_arg), &state_arg), "4 channels");
+    assert_fails_with(
+        &run_bad(&policy, None, &state_arg),
+        &format!("camera `{camera}` is missing"),
+    );
+    assert_fails_with(
+        &run_bad(&policy, Some(&image_arg), "1,2"),
+        "2 values, the policy expects 6",
+    );
+    let o = run_bad(&v1_dir, Some(&image_arg), &state_arg);
     assert_fails_with(&o, "declares no `preprocess` stage");
 }

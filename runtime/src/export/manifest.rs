@@ -187,13 +187,15 @@ pub enum ManifestError {
     },
 }
 
-fn missing(key: &str) -> ManifestError {
+/// A missing-key error.
+pub(super) fn missing(key: &str) -> ManifestError {
     ManifestError::MissingKey {
         key: key.to_string(),
     }
 }
 
-fn invalid(key: &str, reason: impl Into<String>) -> ManifestError {
+/// An invalid-key error.
+pub(super) fn invalid(key: &str, reason: impl Into<String>) -> ManifestError {
     ManifestError::InvalidKey {
         key: key.to_string(),
         reason: reason.into(),

@@ -14,7 +14,7 @@
 //!                  "padding_side": "right", "tokens": "lang_tokens", "mask": "lang_mask" } }
 //! ```
 
-use super::manifest::{ElemType, InputSpec, ManifestError};
+use super::manifest::{invalid, missing, ElemType, InputSpec, ManifestError};
 use serde_json::Value;
 
 /// How a camera frame is brought to the model's size.
@@ -104,19 +104,6 @@ pub struct PreprocessSpec {
     pub prompt_template: String,
     /// The tokenizer.
     pub tokenizer: TokenizerSpec,
-}
-
-fn missing(key: &str) -> ManifestError {
-    ManifestError::MissingKey {
-        key: key.to_string(),
-    }
-}
-
-fn invalid(key: &str, reason: impl Into<String>) -> ManifestError {
-    ManifestError::InvalidKey {
-        key: key.to_string(),
-        reason: reason.into(),
-    }
 }
 
 fn get<'a>(json: &'a Value, parent: &str, key: &str) -> Result<&'a Value, ManifestError> {
