@@ -362,7 +362,9 @@ impl Patcher {
                 .zip(hidden.chunks_exact(d))
                 .zip(self.delta.chunks_exact(d))
             {
-                let norm = dz.iter().map(|v| v * v).sum::<f32>().sqrt();
+                // `dot`'s 16 partial sums: a plain `sum` is one serial chain of 1024
+                // dependent adds per row (about 80 us for 50 rows).
+                let norm = dot(dz, dz).sqrt();
                 info.max_delta_norm = info.max_delta_norm.max(norm);
                 let clamp = match limit {
                     Some(max) if norm > max => {
