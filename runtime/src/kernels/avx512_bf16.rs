@@ -62,7 +62,7 @@ unsafe fn matmul_tile<const R: usize, const NP: usize>(
     pf: Prefetch,
 ) {
     let (pairs, n) = (w.pairs(), w.out_dim());
-    let ldx = 2 * pairs;
+    let ldx = bf16_row_stride(w.in_dim());
     let panels: [*const PairLane; NP] = std::array::from_fn(|j| w.panel(p + j).as_ptr());
     let acc = accumulate::<R, NP>(x.as_ptr().add(r0 * ldx), ldx, pairs, panels, pf);
     for j in 0..NP {
@@ -91,7 +91,7 @@ unsafe fn swiglu_tile<const R: usize>(
     pf: Prefetch,
 ) {
     let (pairs, n) = (w.pairs(), w.hidden_dim());
-    let (ldx, ldo) = (2 * pairs, bf16_row_stride(n));
+    let (ldx, ldo) = (bf16_row_stride(w.in_dim()), bf16_row_stride(n));
     let (gate, up) = w.panels(p);
     let panels = [gate.as_ptr(), up.as_ptr()];
     let acc = accumulate::<R, 2>(x.as_ptr().add(r0 * ldx), ldx, pairs, panels, pf);
@@ -141,8 +141,8 @@ pub unsafe fn convert(x: &[f32], rows: usize, cols: usize, out: &mut [bf16]) {
 /// `out = x W^T (+ bias)`; see [`super::Bf16Kernel::matmul`].
 ///
 /// # Safety
-/// The CPU supports AVX-512F/BW/VL and AVX512-BF16; `x` holds `rows * 2 * w.pairs()`
-/// and `out` `rows * w.out_dim()` values.
+/// The CPU supports AVX-512F/BW/VL and AVX512-BF16; `x` holds `rows` rows of stride
+/// `bf16_row_stride(w.in_dim())` and `out` `rows * w.out_dim()` values.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
 pub unsafe fn matmul(
     x: &[bf16],

@@ -29,16 +29,25 @@ impl Default for PairLane {
 }
 
 /// Row stride (in bf16 elements) of bf16 activations with `cols` columns: `cols`
-/// rounded up to even, so every row is a whole number of input pairs.
+/// rounded up to even, so every row is a whole number of input pairs, plus one cache
+/// line (32 elements) when that stride is a multiple of 512 bytes: such a stride (d =
+/// 1024 is 2048 bytes) maps the 16 rows of an AMX A tile to 2 of the 64 L1 sets, so
+/// the rows evict each other; 2112 bytes spreads them over 16 sets. The padding
+/// columns are zero and never read.
 pub fn bf16_row_stride(cols: usize) -> usize {
-    cols.next_multiple_of(2)
+    let even = cols.next_multiple_of(2);
+    if even > 0 && (2 * even).is_multiple_of(512) {
+        even + 32
+    } else {
+        even
+    }
 }
 
 /// Rows to allocate for bf16 activation scratch that will hold up to `rows` rows:
-/// `rows` rounded up to 32, so the AMX kernels run whole tiles with one configuration
-/// (the padding rows are read, never written; any finite content is fine).
+/// `rows` (the AMX kernels configure their tiles to the rows they compute, so no kernel
+/// reads past them; kept so callers size scratch in one place).
 pub fn bf16_scratch_rows(rows: usize) -> usize {
-    rows.next_multiple_of(32)
+    rows
 }
 
 /// A weight matrix `[out, in]` rounded to bf16 and packed in k-pair panels for
@@ -258,7 +267,8 @@ impl Bf16Kernel {
 
     /// `out[r][o] = sum_k x[r][k] * W[o][k] (+ bias[o])` in f32 from bf16 operands.
     ///
-    /// `x` has row stride `2 * w.pairs()`, `out` row stride `w.out_dim()`.
+    /// `x` has row stride [`bf16_row_stride`]`(w.in_dim())`, `out` row stride
+    /// `w.out_dim()`.
     ///
     /// # Panics
     /// If a slice is shorter than `rows` rows (callers size scratch at load).
@@ -270,7 +280,7 @@ impl Bf16Kernel {
         bias: Option<&[f32]>,
         out: &mut [f32],
     ) {
-        assert!(x.len() >= rows * 2 * w.pairs && out.len() >= rows * w.out_dim);
+        assert!(x.len() >= rows * bf16_row_stride(w.in_dim) && out.len() >= rows * w.out_dim);
         assert!(bias.is_none_or(|b| b.len() == w.out_dim));
         match self {
             #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -291,15 +301,15 @@ impl Bf16Kernel {
     /// The fused SwiGLU hidden layer from bf16 operands, rounded to bf16 for the down
     /// projection: `out[r][j] = bf16(SiLU(x_r . gate_j) * (x_r . up_j))`.
     ///
-    /// `x` has row stride `2 * w.pairs()`; `out` has row stride
-    /// [`bf16_row_stride`]`(w.hidden_dim())`, and its padding column is not written
-    /// (keep it zero).
+    /// `x` has row stride [`bf16_row_stride`]`(w.in_dim())`; `out` has row stride
+    /// [`bf16_row_stride`]`(w.hidden_dim())`, and its padding columns are not written
+    /// (keep them zero).
     ///
     /// # Panics
     /// If a slice is too short.
     pub fn swiglu(self, x: &[bf16], rows: usize, w: &PackedBf16GateUp, out: &mut [bf16]) {
         let stride = bf16_row_stride(w.hidden_dim);
-        assert!(x.len() >= rows * 2 * w.pairs() && out.len() >= rows * stride);
+        assert!(x.len() >= rows * bf16_row_stride(w.in_dim()) && out.len() >= rows * stride);
         match self {
             #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
             // SAFETY: `Amx` is only used after `is_supported` (AMX granted, AVX512-BF16),
@@ -337,15 +347,20 @@ fn convert_portable(x: &[f32], rows: usize, cols: usize, out: &mut [bf16]) {
     }
 }
 
-/// Accumulates rows `r0..r0+MR` of `x` (stride `2 * panel.len()`) against `panel`;
+/// Accumulates rows `r0..r0+MR` of `x` (stride `ldx`) against `panel`;
 /// rows past `rows` repeat the last row (their results are discarded). Per pair the
 /// odd product is added before the even one, as `vdpbf16ps` does.
 #[inline(always)]
-fn accumulate(x: &[bf16], rows: usize, r0: usize, panel: &[PairLane]) -> [[f32; PANEL]; MR] {
-    let ldx = 2 * panel.len();
+fn accumulate(
+    x: &[bf16],
+    ldx: usize,
+    rows: usize,
+    r0: usize,
+    panel: &[PairLane],
+) -> [[f32; PANEL]; MR] {
     let row: [&[bf16]; MR] = std::array::from_fn(|r| {
         let r = (r0 + r).min(rows - 1);
-        &x[r * ldx..(r + 1) * ldx]
+        &x[r * ldx..][..2 * panel.len()]
     });
     let mut acc = [[0.0f32; PANEL]; MR];
     for (q, lane) in panel.iter().enumerate() {
@@ -368,11 +383,11 @@ fn matmul_portable(
     bias: Option<&[f32]>,
     out: &mut [f32],
 ) {
-    let n = w.out_dim;
+    let (n, ldx) = (w.out_dim, bf16_row_stride(w.in_dim));
     for p in 0..w.panels() {
         let cols = (n - p * PANEL).min(PANEL);
         for r0 in (0..rows).step_by(MR) {
-            let acc = accumulate(x, rows, r0, w.panel(p));
+            let acc = accumulate(x, ldx, rows, r0, w.panel(p));
             for (r, acc_r) in acc.iter().enumerate().take(rows - r0) {
                 let dst = &mut out[(r0 + r) * n + p * PANEL..][..cols];
                 for (c, d) in dst.iter_mut().enumerate() {
@@ -385,13 +400,13 @@ fn matmul_portable(
 
 fn swiglu_portable(x: &[bf16], rows: usize, w: &PackedBf16GateUp, out: &mut [bf16]) {
     let n = w.hidden_dim;
-    let stride = bf16_row_stride(n);
+    let (stride, ldx) = (bf16_row_stride(n), bf16_row_stride(w.in_dim()));
     for p in 0..n.div_ceil(PANEL) {
         let cols = (n - p * PANEL).min(PANEL);
         let (gate, up) = w.panels(p);
         for r0 in (0..rows).step_by(MR) {
-            let g = accumulate(x, rows, r0, gate);
-            let u = accumulate(x, rows, r0, up);
+            let g = accumulate(x, ldx, rows, r0, gate);
+            let u = accumulate(x, ldx, rows, r0, up);
             for r in 0..(rows - r0).min(MR) {
                 let dst = &mut out[(r0 + r) * stride + p * PANEL..][..cols];
                 for (c, d) in dst.iter_mut().enumerate() {

@@ -446,6 +446,12 @@ mod tests {
             (13, 47, 33),
             (50, 80, 96),
             (50, 1024, 704),
+            // AMX schedules: one tile step, 2 blocks of 17 rows (9 + 8), 3 blocks of
+            // unequal shapes (a pair and a single), a one-panel last group.
+            (33, 48, 32),
+            (34, 40, 64),
+            (70, 80, 416),
+            (51, 16, 800),
         ] {
             let x: Vec<f32> = (0..rows * in_dim).map(|_| lcg(&mut seed)).collect();
             let w: Vec<f32> = (0..out_dim * in_dim).map(|_| lcg(&mut seed)).collect();
@@ -504,7 +510,15 @@ mod tests {
     #[test]
     fn bf16_swiglu_kernels_agree_and_stay_close_to_f32() {
         let mut seed = 23;
-        for &(rows, hidden, in_dim) in &[(1, 3, 4), (10, 16, 16), (12, 40, 25), (50, 704, 1024)] {
+        for &(rows, hidden, in_dim) in &[
+            (1, 3, 4),
+            (10, 16, 16),
+            (12, 40, 25),
+            (50, 704, 1024),
+            (1, 20, 32),
+            (33, 40, 64),
+            (70, 48, 416),
+        ] {
             let x: Vec<f32> = (0..rows * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
             let scale = 4.0 / (in_dim as f32).sqrt();
             let g: Vec<f32> = (0..hidden * in_dim)
