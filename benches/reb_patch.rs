@@ -4,15 +4,23 @@
 //! * `gemm`: the three GEMMs of a patched step for every kernel this CPU supports (f32
 //!   and bf16; the bf16 rows include rounding their f32 input to bf16), and nalgebra's
 //!   `DMatrix::gemm` on the same shapes as the documented comparison.
+//! * `gemm_cold`: the bf16 expert GEMMs with their weights cold in L2, as in a real
+//!   denoising step (the policy runs between two patches): each call takes the next of
+//!   8 weight copies (8 x 4.3 MB exceeds every L2), so its weights come from L3; beside
+//!   them `stream_bound`, one plain read of the same bytes (the bandwidth bound). Each
+//!   row reports bytes of weights per second (bytes moved / measured time).
 //! * `expert_row`: one row `[1 x d]` through gate/up and down (the weights stream once
 //!   for a single row: the memory-bound end of the expert), f32 and bf16.
 //! * `patch`: the full `Patcher::patch` for the router alone (pool, LayerNorm, logits,
-//!   softmax; no output), the Null route and an expert route in f32 and bf16.
+//!   softmax; no output), the Null route and an expert route in f32 and bf16; the
+//!   `_cold` rows cycle through the 8 experts (each call's weights come from L3).
 //!
-//! Run with `cargo bench --bench reb_patch` (about a minute).
+//! Run with `cargo bench --bench reb_patch` (about two minutes).
 
 use criterion::measurement::WallTime;
-use criterion::{criterion_group, criterion_main, BenchmarkGroup, BenchmarkId, Criterion};
+use criterion::{
+    criterion_group, criterion_main, BenchmarkGroup, BenchmarkId, Criterion, Throughput,
+};
 use failpatch::kernels::{
     bf16_row_stride, bf16_scratch_rows, Bf16Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix,
     PackedGateUp, PackedMatrix,
@@ -142,6 +150,96 @@ fn gemm(c: &mut Criterion) {
     group.finish();
 }
 
+/// Weight copies the cold benches cycle through (8 x 4.3 MB: more than any L2).
+const COLD_COPIES: usize = 8;
+
+/// Reads `words` once (the bandwidth bound of a kernel streaming the same bytes).
+fn read_all(words: &[u64]) -> u64 {
+    let mut acc = [0u64; 8];
+    for chunk in words.chunks_exact(8) {
+        for (a, &w) in acc.iter_mut().zip(chunk) {
+            *a ^= w;
+        }
+    }
+    acc.iter().fold(0, |x, &y| x ^ y)
+}
+
+fn gemm_cold(c: &mut Criterion) {
+    let z = values(H * D, 1, 2.0);
+    let hidden = values(H * DE, 7, 1.0);
+    let experts: Vec<(PackedBf16GateUp, PackedBf16Matrix)> = (0..COLD_COPIES as u64)
+        .map(|e| {
+            let (gate, up) = (
+                values(DE * D, 10 * e + 2, 0.1),
+                values(DE * D, 10 * e + 3, 0.1),
+            );
+            let down = values(D * DE, 10 * e + 4, 0.1);
+            (
+                PackedBf16GateUp::pack(&gate, &up, DE, D),
+                PackedBf16Matrix::pack(&down, D, DE),
+            )
+        })
+        .collect();
+    let (gate_up_bytes, down_bytes) = (2 * DE * D * 2, D * DE * 2);
+    let mut group = configure(c, "gemm_cold");
+    for (name, bytes) in [
+        ("swiglu_50x1024x704", gate_up_bytes),
+        ("down_50x704x1024", down_bytes),
+        ("expert_50x1024x704x1024", gate_up_bytes + down_bytes),
+    ] {
+        let copies: Vec<Vec<u64>> = (0..COLD_COPIES)
+            .map(|i| vec![i as u64; bytes / 8])
+            .collect();
+        let mut next = 0;
+        group.throughput(Throughput::Bytes(bytes as u64));
+        group.bench_function(BenchmarkId::new(name, "stream_bound"), |b| {
+            b.iter(|| {
+                next = (next + 1) % COLD_COPIES;
+                read_all(black_box(&copies[next]))
+            })
+        });
+    }
+    for kernel in [Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16] {
+        if !kernel.is_supported() {
+            continue;
+        }
+        let mut z_bf16 = vec![bf16::ZERO; bf16_scratch_rows(H) * bf16_row_stride(D)];
+        let mut h_bf16 = vec![bf16::ZERO; bf16_scratch_rows(H) * bf16_row_stride(DE)];
+        let mut d_out = vec![0.0f32; H * D];
+        let mut next = 0;
+        kernel.convert(&z, H, D, &mut z_bf16);
+        group.throughput(Throughput::Bytes(gate_up_bytes as u64));
+        group.bench_function(BenchmarkId::new("swiglu_50x1024x704", kernel.name()), |b| {
+            b.iter(|| {
+                next = (next + 1) % COLD_COPIES;
+                kernel.swiglu(black_box(&z_bf16), H, &experts[next].0, &mut h_bf16)
+            })
+        });
+        kernel.convert(&hidden, H, DE, &mut h_bf16);
+        group.throughput(Throughput::Bytes(down_bytes as u64));
+        group.bench_function(BenchmarkId::new("down_50x704x1024", kernel.name()), |b| {
+            b.iter(|| {
+                next = (next + 1) % COLD_COPIES;
+                kernel.matmul(black_box(&h_bf16), H, &experts[next].1, None, &mut d_out)
+            })
+        });
+        group.throughput(Throughput::Bytes((gate_up_bytes + down_bytes) as u64));
+        group.bench_function(
+            BenchmarkId::new("expert_50x1024x704x1024", kernel.name()),
+            |b| {
+                b.iter(|| {
+                    next = (next + 1) % COLD_COPIES;
+                    let (gate_up, down) = &experts[next];
+                    kernel.convert(black_box(&z), H, D, &mut z_bf16);
+                    kernel.swiglu(&z_bf16, H, gate_up, &mut h_bf16);
+                    kernel.matmul(&h_bf16, H, down, None, &mut d_out)
+                })
+            },
+        );
+    }
+    group.finish();
+}
+
 /// One row through the expert: `[1 x d]` -> SwiGLU `[1 x d_e]` -> down `[1 x d]`.
 fn expert_row(c: &mut Criterion) {
     let z = values(D, 1, 2.0);
@@ -241,9 +339,31 @@ fn patch(c: &mut Criterion) {
                     .expect("valid input")
             })
         });
+        if route_mode == RouteMode::Null {
+            continue;
+        }
+        // Every expert in turn: each call's weights come from L3, as in a real step.
+        let mut patchers: Vec<Patcher> = (1..=reb.dims().num_experts as u32)
+            .map(|route| {
+                let options = PatcherOptions {
+                    route_mode: RouteMode::Expert(route),
+                    ..options
+                };
+                Patcher::with_options(Arc::clone(&reb), options).expect("valid options")
+            })
+            .collect();
+        let mut next = 0;
+        group.bench_function(BenchmarkId::new(format!("{name}_cold"), kernel), |b| {
+            b.iter(|| {
+                next = (next + 1) % patchers.len();
+                patchers[next]
+                    .patch(black_box(&z), H, D, Some(&mut action), None)
+                    .expect("valid input")
+            })
+        });
     }
     group.finish();
 }
 
-criterion_group!(benches, gemm, expert_row, patch);
+criterion_group!(benches, gemm, gemm_cold, expert_row, patch);
 criterion_main!(benches);
