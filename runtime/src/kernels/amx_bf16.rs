@@ -107,10 +107,6 @@ fn config(rows0: usize, rows1: usize) -> TileConfig {
 #[repr(C, align(64))]
 struct Stored([[f32; TILE_ROWS * PANEL]; 4]);
 
-impl Stored {
-    const ZERO: Self = Stored([[0.0; TILE_ROWS * PANEL]; 4]);
-}
-
 /// Weight bytes per chunk (see the module docs): with the chunk's A rows (13 rows x 64
 /// bytes a step) it fits L1 (48 KiB) so the second block finds the B tiles there.
 const CHUNK_BYTES: usize = 24 * 1024;
@@ -248,7 +244,8 @@ unsafe fn run(
 /// AMX is available, the tiles are configured, `buf` is valid.
 #[inline(always)]
 unsafe fn accumulators(buf: *mut Stored, two: bool, has1: bool, store: bool) {
-    let o = (*buf).0.as_mut_ptr();
+    // No reference: a spill is uninitialised until its first store.
+    let o = std::ptr::addr_of_mut!((*buf).0).cast::<[f32; TILE_ROWS * PANEL]>();
     tile(o, 0, store);
     if two {
         tile(o.add(1), 1, store);
@@ -307,6 +304,18 @@ struct Pending {
     tiles: *const Stored,
 }
 
+impl Pending {
+    /// Row `r` of stored accumulator tile `t` (16 f32).
+    ///
+    /// # Safety
+    /// The block stored tile `t`.
+    unsafe fn tile_row(&self, t: usize, r: usize) -> *const f32 {
+        std::ptr::addr_of!((*self.tiles).0[t])
+            .cast::<f32>()
+            .add(r * PANEL)
+    }
+}
+
 /// Loads the tile configuration of `rows` unless it is `loaded`.
 ///
 /// # Safety
@@ -351,9 +360,11 @@ unsafe fn schedule(
 ) {
     let (x, ldx) = (x.as_ptr().cast::<u8>(), 2 * stride);
     let steps = pairs / PAIRS_PER_STEP;
-    // Epilogue buffers 0 and 1, then the spills of the two blocks of a pair.
-    let mut bufs = [Stored::ZERO, Stored::ZERO, Stored::ZERO, Stored::ZERO];
-    let (done, spill) = (bufs.as_mut_ptr(), bufs.as_mut_ptr().add(2));
+    // Epilogue buffers 0 and 1, then the spills of the two blocks of a pair: each is
+    // written (by `tilestored`) before it is read, so they need no initialisation.
+    let mut bufs = std::mem::MaybeUninit::<[Stored; 4]>::uninit();
+    let done = bufs.as_mut_ptr().cast::<Stored>();
+    let spill = done.add(2);
     let mut next_done = 0;
     let mut pending: Option<Pending> = None;
     let mut loaded = (0, 0);
@@ -482,7 +493,7 @@ pub unsafe fn matmul(
                 Some(b) => _mm512_maskz_loadu_ps(mask, b.as_ptr().add(col)),
                 None => _mm512_setzero_ps(),
             };
-            let acc = _mm512_load_ps((*p.tiles).0[2 * t + j].as_ptr().add(r * PANEL));
+            let acc = _mm512_load_ps(p.tile_row(2 * t + j, r));
             _mm512_mask_storeu_ps(out.add(out_row * n + col), mask, _mm512_add_ps(acc, bv));
         }
     };
@@ -522,8 +533,8 @@ pub unsafe fn swiglu(x: &[bf16], rows: usize, w: &PackedBf16GateUp, out: &mut [b
         let mask = column_mask(p.panel, n);
         for u in units {
             let (t, r, out_row) = p.rows.row(u);
-            let g = _mm512_load_ps((*p.tiles).0[2 * t].as_ptr().add(r * PANEL));
-            let u = _mm512_load_ps((*p.tiles).0[2 * t + 1].as_ptr().add(r * PANEL));
+            let g = _mm512_load_ps(p.tile_row(2 * t, r));
+            let u = _mm512_load_ps(p.tile_row(2 * t + 1, r));
             let h = _mm512_cvtneps_pbh(_mm512_mul_ps(silu(g), u));
             let h: __m256i = std::mem::transmute(h);
             let dst = out.add(out_row * ldo + p.panel * PANEL);
