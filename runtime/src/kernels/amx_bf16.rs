@@ -10,7 +10,7 @@
 //! activations (at most 135 KB) stay in L2. A group is 2 panels (gate and up panel `p`
 //! for `swiglu`, panels `2g, 2g + 1` for `matmul`), contiguous in memory; groups run in
 //! memory order, so each weight byte comes from L3 once per call, and while a group
-//! computes it prefetches the next one into L2. A group's row blocks (50 rows: 2 blocks
+//! computes it prefetches the head of each page of the next one into L2 (see [`PAGE`]). A group's row blocks (50 rows: 2 blocks
 //! of 13 + 12 rows, one tile configuration, not 16 + 16 + 16 + 2) run in pairs over
 //! chunks of [`CHUNK_BYTES`] of its weights: the first block runs a chunk's tile steps
 //! forward, the second backward, reading the B tiles the first just left in L1, so a
@@ -110,6 +110,16 @@ struct Stored([[f32; TILE_ROWS * PANEL]; 4]);
 /// Weight bytes per chunk (see the module docs): with the chunk's A rows (13 rows x 64
 /// bytes a step) it fits L1 (48 KiB) so the second block finds the B tiles there.
 const CHUNK_BYTES: usize = 24 * 1024;
+
+/// The L2 prefetch of the next group covers the first [`PAGE_HEAD`] bytes of each 4 KiB
+/// page: the L2 streamer stops at page boundaries and follows a page once it sees its
+/// first lines; prefetching every line instead costs a fill buffer per line, which the
+/// tile loads need (measured on the paper shapes, weights cold: expert 297-311 us with
+/// page heads vs 348 us with every line, swiglu with L2-resident weights 131 vs 142 us).
+const PAGE: usize = 4096;
+
+/// See [`PAGE`].
+const PAGE_HEAD: usize = 1024;
 
 /// Rows of one row block: rows `r0..r0 + rows0` in row tile 0 and the next `rows1` in
 /// row tile 1 (0: none).
@@ -368,7 +378,8 @@ unsafe fn schedule(
     let mut next_done = 0;
     let mut pending: Option<Pending> = None;
     let mut loaded = (0, 0);
-    // The L2 prefetch of the next group's weights: cursor, end, lines per tile step.
+    // The L2 prefetch of the head of every page of the next group's weights: cursor,
+    // end, lines per tile step.
     let stream = Cell::new((std::ptr::null::<u8>(), std::ptr::null::<u8>(), 0usize));
     // Runs a block over a range of steps; meanwhile it prefetches and finishes the
     // epilogue of the block before.
@@ -381,6 +392,9 @@ unsafe fn schedule(
                     _mm_prefetch::<_MM_HINT_T1>(cur.cast());
                 }
                 cur = cur.wrapping_add(64);
+                if (cur as usize) % PAGE == PAGE_HEAD {
+                    cur = cur.wrapping_add(PAGE - PAGE_HEAD);
+                }
             }
             stream.set((cur, end, per_step));
             if let Some(p) = &prev {
@@ -408,7 +422,8 @@ unsafe fn schedule(
             let (next, _) = group(g + 1);
             let bytes = (1 + usize::from(next.two)) * pairs * 64;
             let start = next.b[0].cast::<u8>();
-            let per_step = (bytes / 64).div_ceil(blocks * steps);
+            let lines = (bytes / PAGE + 1) * PAGE_HEAD / 64;
+            let per_step = lines.div_ceil(blocks * steps);
             stream.set((start, start.wrapping_add(bytes), per_step));
         } else {
             stream.set((std::ptr::null(), std::ptr::null(), 0));
