@@ -648,7 +648,7 @@ fn inspect(file: &Path) -> Result<(), String> {
 fn inspect_policy(dir: &Path) -> Result<(), String> {
     let export = PolicyExport::load(dir).map_err(|e| e.to_string())?;
     let m = &export.manifest;
-    println!("{}: failpatch-policy v1", dir.display());
+    println!("{}: failpatch-policy v{}", dir.display(), m.version);
     println!(
         "  horizon H = {}, action_dim A = {}, hidden_dim d = {}, steps N = {}, n_exec = {}",
         m.horizon, m.action_dim, m.hidden_dim, m.num_steps, m.n_exec
@@ -679,10 +679,35 @@ fn inspect_policy(dir: &Path) -> Result<(), String> {
             .unwrap_or("the step graph's action_out_proj")
     );
     println!(
-        "  norm over {} dims, robot dims {:?}",
+        "  norm over {} dims ({:?}), robot dims {:?}",
         m.q01.len(),
+        m.norm_formula,
         m.robot_action_dims
     );
+    if let Some(p) = &m.preprocess {
+        println!("  raw inputs (preprocess):");
+        for c in &p.images {
+            let need = if c.optional { "optional" } else { "required" };
+            println!(
+                "    camera {:<36} -> {} [{}x{}], {need}",
+                c.key, c.tensor, c.height, c.width
+            );
+        }
+        if let Some(s) = &p.state {
+            println!(
+                "    state {} ({} values, padded to {}{})",
+                s.key,
+                s.dim,
+                s.pad_to,
+                s.bins
+                    .map_or(String::new(), |b| format!(", {b} bins in the prompt"))
+            );
+        }
+        println!(
+            "    prompt {:?}, tokenizer {} (max {} tokens)",
+            p.prompt_template, p.tokenizer.file, p.tokenizer.max_length
+        );
+    }
     Ok(())
 }
 

@@ -498,6 +498,14 @@ fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
     });
     safetensors::serialize_to_file(views, None, &obs_path).unwrap();
 
+    let o = failpatch(&["inspect", path(&policy)]);
+    let shown = stdout(&o);
+    assert!(
+        shown.contains("failpatch-policy v2")
+            && shown.contains(&format!("camera {camera}"))
+            && shown.contains("256 bins"),
+        "{shown}"
+    );
     let image_arg = format!("{camera}={}", path(&png_path));
     let state_arg = state.join(",");
     let run_raw = |task: &str, out: &Path| {
