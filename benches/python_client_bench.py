@@ -133,6 +133,8 @@ def main():
     ap.add_argument("--deadline-ms", type=float, default=4.0, help="budget that a round trip counts against")
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--sidecar-args", default="", help="extra sidecar flags, e.g. '--cpu 1 --arm-window-ms 5'")
+    ap.add_argument("--client-cpu", type=int, help="pin this process (the client) to one CPU after starting the servers")
     args = ap.parse_args()
     assert os.path.exists(args.bin), f"{args.bin} not found (--bin or FAILPATCH_BIN)"
 
@@ -146,12 +148,15 @@ def main():
     sock_path = os.path.join(tmp, "uds.sock")
     children = []
     sidecar = subprocess.Popen([args.bin, "sidecar", "--reb", reb, "--service", service, "--max-rows",
-                                str(ROWS)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                str(ROWS), *args.sidecar_args.split()],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     children.append(sidecar)
     uds_server = subprocess.Popen([args.bin, "bench-uds-server", "--reb", reb, "--socket", sock_path,
                                    "--max-rows", str(ROWS)], stdout=subprocess.PIPE,
                                   stderr=subprocess.DEVNULL, text=True)
     children.append(uds_server)
+    if args.client_cpu is not None:
+        os.sched_setaffinity(0, {args.client_cpu})
     try:
         line = uds_server.stdout.readline().strip()
         assert line == "ready", f"bench-uds-server said {line!r}"
