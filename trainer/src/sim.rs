@@ -597,18 +597,8 @@ impl SimWorld {
         self.projection.save(&dir.join("action_proj.safetensors"))?;
         for (name, split) in [("train", 0), ("test", 1)] {
             let sub = dir.join(name);
-            std::fs::create_dir_all(&sub).map_err(|e| io(&sub, e))?;
             let data = self.data(split);
-            data.demos.save_with_extra(
-                &sub.join("demos.safetensors"),
-                crate::synth::FAILURE_REGION_TENSOR,
-                &data
-                    .demo_failure_region
-                    .iter()
-                    .map(|&b| b as i64)
-                    .collect::<Vec<_>>(),
-            )?;
-            data.rollouts.save(&sub.join("rollouts.safetensors"))?;
+            crate::synth::save_split(&sub, &data.demos, &data.demo_failure_region, &data.rollouts)?;
             data.annotator_labels.save(&sub.join("labels.json"))?;
             data.labels.save(&sub.join("labels_manual.json"))?;
         }

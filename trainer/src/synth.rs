@@ -289,24 +289,35 @@ impl SynthWorld {
         self.projection.save(&dir.join("action_proj.safetensors"))?;
         for (name, split) in [("train", 0), ("test", 1)] {
             let sub = dir.join(name);
-            std::fs::create_dir_all(&sub).map_err(|e| io(&sub, e))?;
             let data = self.split(split);
-            data.demos.save_with_extra(
-                &sub.join("demos.safetensors"),
-                FAILURE_REGION_TENSOR,
-                &data
-                    .demo_failure_region
-                    .iter()
-                    .map(|&b| b as i64)
-                    .collect::<Vec<_>>(),
-            )?;
-            data.rollouts.save(&sub.join("rollouts.safetensors"))?;
+            save_split(&sub, &data.demos, &data.demo_failure_region, &data.rollouts)?;
             data.labels.save(&sub.join("labels.json"))?;
         }
         let config = serde_json::to_string_pretty(&self.config).unwrap_or_default();
         let path = dir.join("synth.json");
         std::fs::write(&path, config).map_err(|e| io(&path, e))
     }
+}
+
+/// Writes one split's `demos.safetensors` (with `synth_failure_region`) and
+/// `rollouts.safetensors` into `sub` (created); shared with the closed-loop world.
+pub(crate) fn save_split(
+    sub: &Path,
+    demos: &DemoSet,
+    failure_region: &[bool],
+    rollouts: &RolloutSet,
+) -> Result<(), DataError> {
+    std::fs::create_dir_all(sub).map_err(|source| DataError::Io {
+        path: sub.to_path_buf(),
+        source,
+    })?;
+    let region: Vec<i64> = failure_region.iter().map(|&b| b as i64).collect();
+    demos.save_with_extra(
+        &sub.join("demos.safetensors"),
+        FAILURE_REGION_TENSOR,
+        &region,
+    )?;
+    rollouts.save(&sub.join("rollouts.safetensors"))
 }
 
 /// Reads `synth_failure_region` from a synthetic demonstration file.
