@@ -256,7 +256,13 @@ pub unsafe extern "C" fn fp_controller_push_raw_observation(
     checked(|| {
         let c = unsafe { need_mut(controller, "controller") }?;
         let r = unsafe { need_mut(raw, "raw") }?;
-        super::observation::fits(r, c.controller.observation_template())?;
+        let template = &c.controller.observation_template().tensors;
+        super::observation::fits(
+            r,
+            template
+                .iter()
+                .map(|t| (t.name.as_str(), t.shape.as_slice(), t.data.dtype())),
+        )?;
         c.controller
             .try_push_observation(|obs| r.fill(obs))
             .map_err(|e| match e {

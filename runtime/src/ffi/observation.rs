@@ -4,7 +4,7 @@
 //! `fp_controller_push_raw_observation`.
 
 use super::{c_str, checked, fail, fp_status, free_handle, give, need_mut};
-use crate::export::{Manifest, ManifestError, Observation};
+use crate::export::{ElemType, Manifest, ManifestError, Observation};
 use crate::preprocess::{Frame, Preprocessor, RawObservation};
 use crate::status::preprocess_status;
 use std::ffi::c_char;
@@ -261,17 +261,20 @@ pub unsafe extern "C" fn fp_raw_observation_check(raw: *mut fp_raw_observation) 
     checked(|| unsafe { need_mut(raw, "raw") }?.fill_scratch())
 }
 
-/// Whether `raw` may be used with a policy whose observation is `observation`.
-pub(super) fn fits(raw: &fp_raw_observation, observation: &Observation) -> Result<(), fp_status> {
-    let same = raw.scratch.tensors.len() == observation.tensors.len()
-        && raw
-            .scratch
-            .tensors
-            .iter()
-            .zip(&observation.tensors)
-            .all(|(a, b)| {
-                a.name == b.name && a.shape == b.shape && a.data.dtype() == b.data.dtype()
-            });
+/// One observation tensor's name, shape and dtype.
+pub(super) type TensorSig<'a> = (&'a str, &'a [usize], ElemType);
+
+/// Whether `raw` may be used with a policy whose observation tensors are `expected`
+/// (compared in place: nothing is allocated).
+pub(super) fn fits<'a>(
+    raw: &fp_raw_observation,
+    expected: impl ExactSizeIterator<Item = TensorSig<'a>>,
+) -> Result<(), fp_status> {
+    let ours = &raw.scratch.tensors;
+    let same = ours.len() == expected.len()
+        && ours.iter().zip(expected).all(|(a, (name, shape, dtype))| {
+            a.name == name && a.shape == shape && a.data.dtype() == dtype
+        });
     if same {
         Ok(())
     } else {

@@ -344,7 +344,13 @@ pub unsafe extern "C" fn fp_policy_infer_raw(
         let p = unsafe { need_mut(policy, "policy") }?;
         let r = unsafe { need_mut(raw, "raw") }?;
         let out = ChunkOut::check(p, actions_out, actions_len, routes_out, routes_len)?;
-        super::observation::fits(r, &Observation::zeros(&p.policy.manifest().observation))?;
+        let specs = &p.policy.manifest().observation;
+        super::observation::fits(
+            r,
+            specs
+                .iter()
+                .map(|s| (s.name.as_str(), s.shape.as_slice(), s.dtype)),
+        )?;
         r.fill_scratch()?;
         unsafe { run_chunk(p, &r.scratch, noise, noise_len, seed, patcher, out) }
     })
