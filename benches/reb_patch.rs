@@ -2,9 +2,10 @@
 //! A = 32), one thread.
 //!
 //! * `gemm`: the three GEMMs of a patched step for every kernel this CPU supports (f32
-//!   and bf16; the bf16 rows include rounding their f32 input to bf16), and nalgebra's
+//!   bf16 and int8; the bf16 rows include rounding their f32 input to bf16, the int8 rows
+//!   quantizing it, and int8's swiglu also quantizing its output), and nalgebra's
 //!   `DMatrix::gemm` on the same shapes as the documented comparison.
-//! * `gemm_cold`: the bf16 expert GEMMs with their weights cold in L2, as in a real
+//! * `gemm_cold`: the bf16 and int8 expert GEMMs with their weights cold in L2, as in a real
 //!   denoising step (the policy runs between two patches): each call takes the next of
 //!   8 weight copies (8 x 4.3 MB exceeds every L2), so its weights come from L3; beside
 //!   them `stream_bound`, one plain read of the same bytes (the bandwidth bound). Each
@@ -12,7 +13,7 @@
 //! * `expert_row`: one row `[1 x d]` through gate/up and down (the weights stream once
 //!   for a single row: the memory-bound end of the expert), f32 and bf16.
 //! * `patch`: the full `Patcher::patch` for the router alone (pool, LayerNorm, logits,
-//!   softmax; no output), the Null route and an expert route in f32 and bf16; the
+//!   softmax; no output), the Null route and an expert route in f32, bf16 and int8; the
 //!   `_cold` rows cycle through the 8 experts (each call's weights come from L3).
 //!
 //! Run with `cargo bench --bench reb_patch` (about two minutes).
@@ -22,8 +23,9 @@ use criterion::{
     criterion_group, criterion_main, BenchmarkGroup, BenchmarkId, Criterion, Throughput,
 };
 use failpatch::kernels::{
-    bf16_row_stride, bf16_scratch_rows, Bf16Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix,
-    PackedGateUp, PackedMatrix,
+    bf16_row_stride, bf16_scratch_rows, int8_row_stride, int8_scratch_rows, Bf16Kernel, Int8Kernel,
+    Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedInt8GateUp, PackedInt8Matrix,
+    PackedMatrix,
 };
 use failpatch::reb::InitOptions;
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
@@ -116,6 +118,33 @@ fn gemm(c: &mut Criterion) {
         let mut d_out = vec![0.0f32; H * D];
         group.bench_function(BenchmarkId::new("down_50x704x1024", kernel.name()), |b| {
             b.iter(|| kernel.matmul(black_box(&h_bf16), H, &down_bf16, None, &mut d_out))
+        });
+    }
+
+    let gate_up_int8 = PackedInt8GateUp::pack(&gate, &up, DE, D);
+    let down_int8 = PackedInt8Matrix::pack(&down, D, DE);
+    for kernel in [Int8Kernel::Amx, Int8Kernel::Portable] {
+        if !kernel.is_supported() {
+            continue;
+        }
+        let mut z_q = vec![0i8; int8_scratch_rows(H) * int8_row_stride(D)];
+        let mut h_q = vec![0i8; int8_scratch_rows(H) * int8_row_stride(DE)];
+        let (mut s_z, mut s_h) = (vec![0.0f32; H], vec![0.0f32; H]);
+        let mut h_out = vec![0.0f32; H * DE];
+        group.bench_function(BenchmarkId::new("quantize_50x1024", kernel.name()), |b| {
+            b.iter(|| kernel.quantize(black_box(&z), H, D, &mut z_q, &mut s_z))
+        });
+        group.bench_function(BenchmarkId::new("swiglu_50x1024x704", kernel.name()), |b| {
+            b.iter(|| {
+                kernel.quantize(black_box(&z), H, D, &mut z_q, &mut s_z);
+                kernel.swiglu(&z_q, &s_z, H, &gate_up_int8, &mut h_out);
+                kernel.quantize(&h_out, H, DE, &mut h_q, &mut s_h)
+            })
+        });
+        kernel.quantize(&hidden, H, DE, &mut h_q, &mut s_h);
+        let mut d_out = vec![0.0f32; H * D];
+        group.bench_function(BenchmarkId::new("down_50x704x1024", kernel.name()), |b| {
+            b.iter(|| kernel.matmul(black_box(&h_q), &s_h, H, &down_int8, &mut d_out))
         });
     }
 
@@ -237,6 +266,46 @@ fn gemm_cold(c: &mut Criterion) {
             },
         );
     }
+    // int8: the same weights quantized, half the bytes of bf16 (`stream_bound` above is
+    // for the bf16 byte counts).
+    let int8_experts: Vec<(PackedInt8GateUp, PackedInt8Matrix)> = (0..COLD_COPIES as u64)
+        .map(|e| {
+            let (gate, up) = (
+                values(DE * D, 10 * e + 2, 0.1),
+                values(DE * D, 10 * e + 3, 0.1),
+            );
+            let down = values(D * DE, 10 * e + 4, 0.1);
+            (
+                PackedInt8GateUp::pack(&gate, &up, DE, D),
+                PackedInt8Matrix::pack(&down, D, DE),
+            )
+        })
+        .collect();
+    let int8_bytes = (gate_up_bytes + down_bytes) / 2;
+    for kernel in [Int8Kernel::Amx, Int8Kernel::Portable] {
+        if !kernel.is_supported() {
+            continue;
+        }
+        let mut z_q = vec![0i8; int8_scratch_rows(H) * int8_row_stride(D)];
+        let mut h_q = vec![0i8; int8_scratch_rows(H) * int8_row_stride(DE)];
+        let (mut s_z, mut s_h) = (vec![0.0f32; H], vec![0.0f32; H]);
+        let (mut h_out, mut d_out) = (vec![0.0f32; H * DE], vec![0.0f32; H * D]);
+        let mut next = 0;
+        group.throughput(Throughput::Bytes(int8_bytes as u64));
+        group.bench_function(
+            BenchmarkId::new("expert_50x1024x704x1024", kernel.name()),
+            |b| {
+                b.iter(|| {
+                    next = (next + 1) % COLD_COPIES;
+                    let (gate_up, down) = &int8_experts[next];
+                    kernel.quantize(black_box(&z), H, D, &mut z_q, &mut s_z);
+                    kernel.swiglu(&z_q, &s_z, H, gate_up, &mut h_out);
+                    kernel.quantize(&h_out, H, DE, &mut h_q, &mut s_h);
+                    kernel.matmul(&h_q, &s_h, H, down, &mut d_out)
+                })
+            },
+        );
+    }
     group.finish();
 }
 
@@ -320,6 +389,7 @@ fn patch(c: &mut Criterion) {
         ("null", RouteMode::Null, Precision::F32),
         ("expert1", RouteMode::Expert(1), Precision::F32),
         ("expert1_bf16", RouteMode::Expert(1), Precision::Bf16),
+        ("expert1_int8", RouteMode::Expert(1), Precision::Int8),
     ] {
         let options = PatcherOptions {
             max_rows: H,
@@ -331,6 +401,7 @@ fn patch(c: &mut Criterion) {
         let kernel = match precision {
             Precision::F32 => reb.kernel().name(),
             Precision::Bf16 => reb.bf16_kernel().name(),
+            Precision::Int8 => reb.int8_kernel().name(),
         };
         group.bench_function(BenchmarkId::new(name, kernel), |b| {
             b.iter(|| {

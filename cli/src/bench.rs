@@ -100,6 +100,9 @@ enum Scenario {
     /// `patch-expert` with the expert GEMMs in bf16 (`Precision::Bf16`: bf16 weights and
     /// activations, f32 accumulation; AMX-BF16 or AVX512-BF16 where the CPU has it).
     PatchExpertBf16,
+    /// `patch-expert` with the expert GEMMs in int8 (`Precision::Int8`: per-channel int8
+    /// weights, per-row int8 activations, exact i32 sums; AMX-INT8 where the CPU has it).
+    PatchExpertInt8,
     /// ONNX Runtime on the Top-1 export (nested `If`s on the route run only the chosen
     /// expert, from its own weight initializers), on the Null-routed and expert-routed
     /// hidden states, 1 thread and all.
@@ -264,6 +267,7 @@ fn bench_scenarios(
         Scenario::PatchNull,
         Scenario::PatchExpert,
         Scenario::PatchExpertBf16,
+        Scenario::PatchExpertInt8,
         Scenario::OrtTop1,
         Scenario::OrtTop1Gather,
         Scenario::OrtDense,
@@ -305,6 +309,7 @@ fn bench_scenarios(
             let (label, route) = match (mode, precision) {
                 (RouteMode::Expert(r), Precision::F32) => ("patch-expert", r),
                 (RouteMode::Expert(r), Precision::Bf16) => ("patch-expert-bf16", r),
+                (RouteMode::Expert(r), Precision::Int8) => ("patch-expert-int8", r),
                 _ => ("patch-null", 0),
             };
             let mut samples = time_calls(iters, warmup, || {
@@ -337,6 +342,10 @@ fn bench_scenarios(
         if wants(Scenario::PatchExpertBf16) {
             let mode = RouteMode::Expert(expert_route);
             time_patch(results, mode, Precision::Bf16, &expert.z)?;
+        }
+        if wants(Scenario::PatchExpertInt8) {
+            let mode = RouteMode::Expert(expert_route);
+            time_patch(results, mode, Precision::Int8, &expert.z)?;
         }
         ort(results, OnnxVariant::Top1, &expert.z)?;
         ort(results, OnnxVariant::Top1Gather, &expert.z)?;

@@ -90,7 +90,7 @@ enum Command {
         /// Clamp each row's ||dZ_t|| to this value.
         #[arg(long)]
         max_patch_norm: Option<f32>,
-        /// Expert arithmetic: f32, or bf16 (AMX-BF16 / AVX512-BF16 where available).
+        /// Expert arithmetic: f32, bf16 (AMX-BF16 / AVX512-BF16 where available) or int8 (AMX-INT8).
         #[arg(long, default_value = "f32")]
         precision: Precision,
     },
@@ -129,7 +129,7 @@ enum Command {
         /// Largest rows per request (the chunk length H).
         #[arg(long, default_value_t = 50)]
         max_rows: usize,
-        /// Expert arithmetic: f32, or bf16 (AMX-BF16 / AVX512-BF16 where available).
+        /// Expert arithmetic: f32, bf16 (AMX-BF16 / AVX512-BF16 where available) or int8 (AMX-INT8).
         #[arg(long, default_value = "f32")]
         precision: Precision,
         /// Most microseconds to poll for the next request after an answer (adaptive

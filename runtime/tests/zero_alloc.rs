@@ -1,7 +1,8 @@
-//! `Patcher::patch` performs zero heap allocations: counted by a global allocator that
-//! tallies every allocation made on the calling thread.
+//! `Patcher::patch` performs zero heap allocations on every kernel and precision (f32,
+//! bf16, int8): counted by a global allocator that tallies every allocation made on the
+//! calling thread.
 
-use failpatch::kernels::Bf16Kernel;
+use failpatch::kernels::{Bf16Kernel, Int8Kernel};
 use failpatch::reb::InitOptions;
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
 use std::sync::Arc;
@@ -31,10 +32,17 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
     let mut action = vec![0.0; 50 * 32];
     let mut patched = vec![0.0; 50 * d];
     // Every f32 kernel, then every bf16 kernel (bf16 weights, activations rounded per
-    // call into the patcher's scratch).
-    let f32_kernels = kernels::f32_kernels("zero_alloc")
-        .into_iter()
-        .map(|k| (format!("f32 {}", k.name()), Precision::F32, Some(k), None));
+    // call into the patcher's scratch), then every int8 kernel (activations quantized
+    // per call into the patcher's scratch).
+    let f32_kernels = kernels::f32_kernels("zero_alloc").into_iter().map(|k| {
+        (
+            format!("f32 {}", k.name()),
+            Precision::F32,
+            Some(k),
+            None,
+            None,
+        )
+    });
     let bf16_kernels = kernels::bf16_kernels(
         "zero_alloc",
         &[
@@ -44,12 +52,36 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
         ],
     )
     .into_iter()
-    .map(|k| (format!("bf16 {}", k.name()), Precision::Bf16, None, Some(k)));
-    for (kernel, precision, f32_kernel, bf16_kernel) in f32_kernels.into_iter().chain(bf16_kernels)
+    .map(|k| {
+        (
+            format!("bf16 {}", k.name()),
+            Precision::Bf16,
+            None,
+            Some(k),
+            None,
+        )
+    });
+    let int8_kernels =
+        kernels::int8_kernels("zero_alloc", &[Int8Kernel::Amx, Int8Kernel::Portable])
+            .into_iter()
+            .map(|k| {
+                (
+                    format!("int8 {}", k.name()),
+                    Precision::Int8,
+                    None,
+                    None,
+                    Some(k),
+                )
+            });
+    for (kernel, precision, f32_kernel, bf16_kernel, int8_kernel) in f32_kernels
+        .into_iter()
+        .chain(bf16_kernels)
+        .chain(int8_kernels)
     {
         let mut reb = Reb::from_bytes(&options.to_bytes().unwrap()).unwrap();
         if f32_kernel.is_some_and(|k| !reb.set_kernel(k))
             || bf16_kernel.is_some_and(|k| !reb.set_bf16_kernel(k))
+            || int8_kernel.is_some_and(|k| !reb.set_int8_kernel(k))
         {
             continue;
         }

@@ -188,6 +188,32 @@ def bf16_round(x):
     return bf16_bits_to_f32(f32_to_bf16_bits(np.asarray(x, dtype=np.float32))).astype(np.float64)
 
 
+def quantize_rows_int8(x):
+    """Symmetric int8 quantization of each row of float32 `x`: s = max|row| / 127,
+    q = round_half_even(v * (127 / max|row|)) clipped to [-127, 127], all in float32 (an
+    all-zero row has s = 0, q = 0). Returns (q as int64, s as float32)."""
+    x = np.asarray(x, dtype=np.float32)
+    mx = np.abs(x).max(axis=1)
+    nonzero = mx > 0
+    safe = np.where(nonzero, mx, np.float32(1.0)).astype(np.float32)
+    inv = np.where(nonzero, np.float32(127.0) / safe, np.float32(0.0)).astype(np.float32)
+    scale = np.where(nonzero, safe / np.float32(127.0), np.float32(0.0)).astype(np.float32)
+    q = np.clip(np.rint(x * inv[:, None]), -127, 127).astype(np.int64)
+    return q, scale
+
+
+def int8_linear(xq, sx, wq, sw):
+    """Exact integer sums (int64) of int8 operands, dequantized in float32 as
+    acc * (s_x[row] * s_w[col])."""
+    acc = xq @ wq.T
+    return acc.astype(np.float32) * (sx[:, None] * sw[None, :])
+
+
+def silu32(x):
+    x = np.asarray(x, dtype=np.float32)
+    return x / (np.float32(1.0) + np.exp(-x))
+
+
 def reference_patch(w, meta, Z, max_patch_norm=None, precision="f32", force_route=None):
     """Reference patch in float64. w: decoded tensors {name: ndarray}; Z: [H,d] or [1,H,d].
 
@@ -195,7 +221,13 @@ def reference_patch(w, meta, Z, max_patch_norm=None, precision="f32", force_rout
     expert weights and the SwiGLU layer are rounded to bfloat16 (from their float32
     values) and the products summed exactly (float64 here, float32 in a kernel); the
     router, the residual add and action_proj stay full precision. force_route picks the
-    route instead of the router's Top-1 (probs are still the router's)."""
+    route instead of the router's Top-1 (probs are still the router's).
+
+    precision "int8" emulates int8 expert GEMMs from their definition: each weight row
+    (output channel) and each row of Z quantized symmetrically to int8
+    (`quantize_rows_int8`), exact integer sums, dequantized with s_x[row] * s_w[col] in
+    float32; the SwiGLU layer SiLU(g) * u in float32, quantized per row the same way for
+    the down projection, whose dequantized float32 output is dZ."""
     Z = np.asarray(Z, dtype=np.float64)
     Z = Z.reshape(Z.shape[-2], Z.shape[-1])
     eps = float(meta.get("layer_norm_eps", "1e-5"))
@@ -215,7 +247,16 @@ def reference_patch(w, meta, Z, max_patch_norm=None, precision="f32", force_rout
         gate = w[f"experts.{route}.gate.weight"]
         up = w[f"experts.{route}.up.weight"]
         down = w[f"experts.{route}.down.weight"]
-        if precision == "bf16":
+        if precision == "int8":
+            zq, sz = quantize_rows_int8(Z)
+            gq, sg = quantize_rows_int8(gate)
+            uq, su = quantize_rows_int8(up)
+            dq, sd = quantize_rows_int8(down)
+            g = int8_linear(zq, sz, gq, sg)
+            u = int8_linear(zq, sz, uq, su)
+            hq, sh = quantize_rows_int8(silu32(g) * u)
+            dZ = int8_linear(hq, sh, dq, sd).astype(np.float64)
+        elif precision == "bf16":
             Zb = bf16_round(Z)
             g = Zb @ bf16_round(gate).T
             u = Zb @ bf16_round(up).T
@@ -352,8 +393,9 @@ def main(argv=None):
     p.add_argument("--hidden", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--max-patch-norm", type=float, default=None)
-    p.add_argument("--precision", choices=["f32", "bf16"], default="f32",
-                   help="bf16: emulate bf16 expert GEMMs (bf16 operands, exact sums)")
+    p.add_argument("--precision", choices=["f32", "bf16", "int8"], default="f32",
+                   help="bf16: emulate bf16 expert GEMMs (bf16 operands, exact sums); "
+                        "int8: int8 GEMMs (per-channel / per-row scales, exact integer sums)")
     p.add_argument("--route", type=int, default=None, help="force this route")
     a = ap.parse_args(argv)
     if a.cmd == "goldens":

@@ -61,6 +61,22 @@ def test_bf16_rounding():
     assert R.bf16_bits_to_f32(np.array([0x3F80], dtype=np.uint16))[0] == 1.0
 
 
+def test_int8_quantization():
+    x = np.array([[0, 0, 0], [127, 2.5, -3.5], [1, -0.5, 0.25]], dtype=np.float32)
+    q, s = R.quantize_rows_int8(x)
+    assert q.tolist() == [[0, 0, 0], [127, 2, -4], [127, -64, 32]]  # ties to even
+    assert s.tolist() == [0.0, 1.0, np.float32(1 / 127)]
+    # int8 patch: closer to f32 than 5 %, and the emulation differs from f32 math.
+    tensors, meta = R.make_reb(64, 48, 2, 8, seed=3, force_route=1)
+    w = decoded(tensors)
+    Z = np.random.default_rng(2).standard_normal((50, 64)).astype(np.float32)
+    f32 = R.reference_patch(w, meta, Z)
+    i8 = R.reference_patch(w, meta, Z, precision="int8")
+    dz = f32["patched_hidden"] - Z
+    err = np.linalg.norm(i8["patched_hidden"] - f32["patched_hidden"]) / np.linalg.norm(dz)
+    assert 1e-4 < err < 5e-2, err
+
+
 def test_forced_routes_win():
     Z = np.random.default_rng(1).standard_normal((6, 32)).astype(np.float32)
     for dtype in ("F32", "BF16", "F16"):

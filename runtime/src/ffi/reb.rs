@@ -73,6 +73,10 @@ pub const FP_PRECISION_F32: u32 = 0;
 /// `fp_patcher_options::precision`: bf16 expert GEMMs (bf16 weights and activations,
 /// f32 accumulation; AMX-BF16 or AVX512-BF16 where the CPU has it).
 pub const FP_PRECISION_BF16: u32 = 1;
+/// `fp_patcher_options::precision`: int8 expert GEMMs (weights per output channel and
+/// activations per row quantized symmetrically, exact i32 sums; AMX-INT8 where the CPU
+/// has it).
+pub const FP_PRECISION_INT8: u32 = 2;
 /// `fp_patcher_options::route_mode`: the router's Top-1 choice (FailPatch inference).
 pub const FP_ROUTE_TOP1: u32 = 0;
 /// `fp_patcher_options::route_mode`: always the Null route (the base policy).
@@ -91,7 +95,7 @@ pub struct fp_patcher_options {
     pub struct_size: usize,
     /// Most rows one call may patch (the chunk length H); scratch is sized for it.
     pub max_rows: usize,
-    /// `FP_PRECISION_F32` or `FP_PRECISION_BF16`.
+    /// `FP_PRECISION_F32`, `FP_PRECISION_BF16` or `FP_PRECISION_INT8`.
     pub precision: u32,
     /// `FP_ROUTE_TOP1`, `FP_ROUTE_NULL` or `FP_ROUTE_EXPERT`.
     pub route_mode: u32,
@@ -227,11 +231,10 @@ pub(super) unsafe fn patcher_options(
     let precision = match o.precision {
         FP_PRECISION_F32 => Precision::F32,
         FP_PRECISION_BF16 => Precision::Bf16,
-        p => {
-            return invalid(format!(
-                "options.precision {p} is neither FP_PRECISION_F32 nor FP_PRECISION_BF16"
-            ))
-        }
+        FP_PRECISION_INT8 => Precision::Int8,
+        p => return invalid(format!(
+            "options.precision {p} is not FP_PRECISION_F32, FP_PRECISION_BF16 or FP_PRECISION_INT8"
+        )),
     };
     let route_mode = match o.route_mode {
         FP_ROUTE_TOP1 => RouteMode::Top1,

@@ -15,13 +15,19 @@
 //! module docs.
 
 mod amx_bf16;
+mod amx_int8;
 mod avx512;
 mod avx512_bf16;
 mod bf16;
+mod int8;
 mod portable;
 
 pub use bf16::{
     bf16_row_stride, bf16_scratch_rows, Bf16Kernel, PackedBf16GateUp, PackedBf16Matrix, PairLane,
+};
+pub use int8::{
+    int8_row_stride, int8_scratch_rows, silu_exact, Int8Kernel, PackedInt8GateUp, PackedInt8Matrix,
+    QuadLane, INT8_STEP,
 };
 
 /// Output columns per packed panel (one AVX-512 register of f32).

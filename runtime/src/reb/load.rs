@@ -208,6 +208,8 @@ impl Reb {
             kernel,
             bf16_kernel: Bf16Kernel::detect(),
             bf16_experts: std::sync::OnceLock::new(),
+            int8_kernel: crate::kernels::Int8Kernel::detect(),
+            int8_experts: std::sync::OnceLock::new(),
         })
     }
 }

@@ -6,6 +6,7 @@
 //! with residual scale `s`, then the frozen projection `W_v`.
 
 mod init;
+mod int8_expert;
 mod load;
 pub mod onnx_export;
 mod patcher;
@@ -19,7 +20,7 @@ pub use patcher::{
 };
 
 use crate::kernels::{
-    Bf16Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedMatrix,
+    Bf16Kernel, Int8Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedMatrix,
 };
 use std::sync::OnceLock;
 
@@ -114,6 +115,10 @@ pub struct Reb {
     bf16_kernel: Bf16Kernel,
     /// bf16 copies of the experts, packed when the first bf16 patcher is created.
     bf16_experts: OnceLock<Vec<Bf16Expert>>,
+    /// The kernel of the int8 path, chosen at load like `kernel`.
+    int8_kernel: Int8Kernel,
+    /// int8 copies of the experts, quantized when the first int8 patcher is created.
+    int8_experts: OnceLock<Vec<int8_expert::Int8Expert>>,
 }
 
 impl Reb {
@@ -203,6 +208,7 @@ impl std::fmt::Debug for Reb {
             .field("config", &self.config)
             .field("kernel", &self.kernel)
             .field("bf16_kernel", &self.bf16_kernel)
+            .field("int8_kernel", &self.int8_kernel)
             .finish_non_exhaustive()
     }
 }

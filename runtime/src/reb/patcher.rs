@@ -4,6 +4,7 @@
 //! so [`Patcher::patch`] performs no heap allocation and no syscall. It belongs to one
 //! thread at a time; the [`Reb`] it reads is shared.
 
+use super::int8_expert::{self, Int8Scratch};
 use super::Reb;
 use crate::kernels::{bf16_row_stride, bf16_scratch_rows};
 use half::bf16;
@@ -38,6 +39,12 @@ pub enum Precision {
     /// 3e-4); without AVX512-BF16 a portable kernel computes the same rounded products
     /// in f32 (bit-identical to the AVX512-BF16 kernel; AMX differs by ~1e-6).
     Bf16,
+    /// int8 weights (symmetric, one scale per output channel, quantized when the
+    /// patcher is created) and int8 activations (`Z` and the SwiGLU layer, one scale
+    /// per row, per call), summed exactly in i32 (AMX-INT8 tiles, else a portable
+    /// kernel with bit-identical results): half the weight bytes of bf16. Relative
+    /// (Frobenius) error of `dZ` about 1.6e-2 on the paper shapes (see int8_patch.rs).
+    Int8,
 }
 
 impl Precision {
@@ -46,13 +53,14 @@ impl Precision {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         }
     }
 }
 
-/// A [`Precision`] name that is neither `f32` nor `bf16`.
+/// A [`Precision`] name that is not `f32`, `bf16` or `int8`.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("unknown precision {0:?}: expected f32 or bf16")]
+#[error("unknown precision {0:?}: expected f32, bf16 or int8")]
 pub struct ParsePrecisionError(pub String);
 
 impl std::str::FromStr for Precision {
@@ -62,6 +70,7 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
+            "int8" => Ok(Precision::Int8),
             other => Err(ParsePrecisionError(other.to_string())),
         }
     }
@@ -202,6 +211,8 @@ pub struct Patcher {
     /// The SwiGLU layer in bf16 (`bf16_scratch_rows(max_rows) * bf16_row_stride(d_e)`;
     /// bf16 precision only). Its padding column stays zero.
     expert_hidden_bf16: Vec<bf16>,
+    /// The int8 path's scratch (int8 precision only).
+    int8: Int8Scratch,
     /// `dZ` (`max_rows * d`).
     delta: Vec<f32>,
     /// `Z'` when the caller does not ask for it (`max_rows * d`).
@@ -247,6 +258,15 @@ impl Patcher {
                 reb.bf16_experts();
                 (0, bf16_scratch_rows(rows))
             }
+            Precision::Int8 => {
+                // Quantize the int8 experts now (once per REB), never in `patch`.
+                reb.int8_experts();
+                (0, 0)
+            }
+        };
+        let int8 = match options.precision {
+            Precision::Int8 => Int8Scratch::new(dims, rows),
+            _ => Int8Scratch::default(),
         };
         Ok(Self {
             pooled: vec![0.0; d],
@@ -256,6 +276,7 @@ impl Patcher {
             expert_hidden_bf16: vec![bf16::ZERO; bf16_rows * bf16_row_stride(dims.expert_dim)],
             delta: vec![0.0; rows * d],
             patched: vec![0.0; rows * d],
+            int8,
             reb,
             options,
         })
@@ -349,6 +370,9 @@ impl Patcher {
                         None,
                         &mut self.delta,
                     );
+                }
+                Precision::Int8 => {
+                    int8_expert::delta(reb, index, hidden, rows, &mut self.int8, &mut self.delta)
                 }
             }
             let dest = match hidden_out {

@@ -5,7 +5,7 @@
 //! cover them (the AMX and AVX-512 hosts we benchmark on).
 #![allow(dead_code)]
 
-use failpatch::kernels::{Bf16Kernel, Kernel};
+use failpatch::kernels::{Bf16Kernel, Int8Kernel, Kernel};
 
 /// Whether `FAILPATCH_REQUIRE_KERNELS` demands the kernel `name`.
 fn required(name: &str) -> bool {
@@ -56,4 +56,9 @@ pub fn f32_kernels(test: &str) -> Vec<Kernel> {
 /// The bf16 kernels among `all` this CPU runs.
 pub fn bf16_kernels(test: &str, all: &[Bf16Kernel]) -> Vec<Bf16Kernel> {
     announce(test, all, Bf16Kernel::is_supported, Bf16Kernel::name)
+}
+
+/// The int8 kernels among `all` this CPU runs.
+pub fn int8_kernels(test: &str, all: &[Int8Kernel]) -> Vec<Int8Kernel> {
+    announce(test, all, Int8Kernel::is_supported, Int8Kernel::name)
 }
