@@ -57,6 +57,13 @@
 #define FP_PRECISION_BF16 1
 
 /**
+ * `fp_patcher_options::precision`: int8 expert GEMMs (weights per output channel and
+ * activations per row quantized symmetrically, exact i32 sums; AMX-INT8 where the CPU
+ * has it).
+ */
+#define FP_PRECISION_INT8 2
+
+/**
  * `fp_patcher_options::route_mode`: the router's Top-1 choice (FailPatch inference).
  */
 #define FP_ROUTE_TOP1 0
@@ -244,7 +251,7 @@ struct fp_patcher_options {
    */
   size_t max_rows;
   /**
-   * `FP_PRECISION_F32` or `FP_PRECISION_BF16`.
+   * `FP_PRECISION_F32`, `FP_PRECISION_BF16` or `FP_PRECISION_INT8`.
    */
   uint32_t precision;
   /**

@@ -289,7 +289,11 @@ inline Tensor tensor(const char *name, fp_dtype dtype, const void *data, size_t 
 // ---------------------------------------------------------------------------------------
 // Options
 
-enum class Precision : uint32_t { F32 = FP_PRECISION_F32, BF16 = FP_PRECISION_BF16 };
+enum class Precision : uint32_t {
+  F32 = FP_PRECISION_F32,
+  BF16 = FP_PRECISION_BF16,
+  INT8 = FP_PRECISION_INT8
+};
 
 /// fp_patcher_options: from fp_patcher_options_default() (50 rows, f32, Top-1, no clamp).
 class PatcherOptions {
