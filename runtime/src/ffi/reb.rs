@@ -232,9 +232,11 @@ pub(super) unsafe fn patcher_options(
         FP_PRECISION_F32 => Precision::F32,
         FP_PRECISION_BF16 => Precision::Bf16,
         FP_PRECISION_INT8 => Precision::Int8,
-        p => return invalid(format!(
-            "options.precision {p} is not FP_PRECISION_F32, FP_PRECISION_BF16 or FP_PRECISION_INT8"
-        )),
+        p => {
+            return invalid(format!(
+                "options.precision {p} is not an FP_PRECISION_* value"
+            ))
+        }
     };
     let route_mode = match o.route_mode {
         FP_ROUTE_TOP1 => RouteMode::Top1,
