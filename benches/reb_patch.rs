@@ -123,7 +123,7 @@ fn gemm(c: &mut Criterion) {
 
     let gate_up_int8 = PackedInt8GateUp::pack(&gate, &up, DE, D);
     let down_int8 = PackedInt8Matrix::pack(&down, D, DE);
-    for kernel in [Int8Kernel::Amx, Int8Kernel::Portable] {
+    for kernel in [Int8Kernel::Amx, Int8Kernel::Avx2, Int8Kernel::Portable] {
         if !kernel.is_supported() {
             continue;
         }
@@ -282,7 +282,7 @@ fn gemm_cold(c: &mut Criterion) {
         })
         .collect();
     let int8_bytes = (gate_up_bytes + down_bytes) / 2;
-    for kernel in [Int8Kernel::Amx, Int8Kernel::Portable] {
+    for kernel in [Int8Kernel::Amx, Int8Kernel::Avx2, Int8Kernel::Portable] {
         if !kernel.is_supported() {
             continue;
         }

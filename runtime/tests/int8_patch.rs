@@ -195,7 +195,7 @@ fn int8_kernels_match_the_portable_int8_fallback() {
     assert!(portable.set_int8_kernel(Int8Kernel::Portable));
     let portable = Arc::new(portable);
     let z = hidden_states(9);
-    for kernel in kernels::int8_kernels("int8_patch", &[Int8Kernel::Amx]) {
+    for kernel in kernels::int8_kernels("int8_patch", &[Int8Kernel::Amx, Int8Kernel::Avx2]) {
         let mut native = paper_reb();
         assert!(
             native.set_int8_kernel(kernel),

@@ -61,18 +61,20 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
             None,
         )
     });
-    let int8_kernels =
-        kernels::int8_kernels("zero_alloc", &[Int8Kernel::Amx, Int8Kernel::Portable])
-            .into_iter()
-            .map(|k| {
-                (
-                    format!("int8 {}", k.name()),
-                    Precision::Int8,
-                    None,
-                    None,
-                    Some(k),
-                )
-            });
+    let int8_kernels = kernels::int8_kernels(
+        "zero_alloc",
+        &[Int8Kernel::Amx, Int8Kernel::Avx2, Int8Kernel::Portable],
+    )
+    .into_iter()
+    .map(|k| {
+        (
+            format!("int8 {}", k.name()),
+            Precision::Int8,
+            None,
+            None,
+            Some(k),
+        )
+    });
     for (kernel, precision, f32_kernel, bf16_kernel, int8_kernel) in f32_kernels
         .into_iter()
         .chain(bf16_kernels)

@@ -14,8 +14,8 @@
 //! stride [`int8_row_stride`]; their padding columns are written as zero.
 //!
 //! The kernel is chosen once ([`Int8Kernel::detect`]): AMX-INT8 tiles where the CPU and
-//! the OS allow them, else a portable kernel. Both compute the same integer sums and run
-//! the same f32 epilogue (the dequantization above, SiLU with the exp polynomial of the
+//! the OS allow them, else AVX2, else a portable kernel. All compute the same integer
+//! sums and run the same f32 epilogue (the dequantization above, SiLU with the exp polynomial of the
 //! AVX-512 kernels, [`silu_exact`]), so their results are bit-identical.
 
 use super::{PackedGateUp, PackedMatrix, PANEL};
@@ -248,6 +248,9 @@ pub enum Int8Kernel {
     /// AMX-INT8 tiles (`tdpbssd`, up to 64 rows x 16 columns per block) with an AVX-512
     /// epilogue and quantization; Linux only.
     Amx,
+    /// AVX2 (`vpmaddwd` on sign-extended operands, up to 3 rows x 16 columns per tile)
+    /// with the portable epilogue.
+    Avx2,
     /// Portable loops: the same integer sums and f32 epilogue.
     Portable,
 }
@@ -259,7 +262,7 @@ impl Int8Kernel {
         if std::env::var("FAILPATCH_KERNEL").is_ok_and(|v| v == "portable") {
             return Int8Kernel::Portable;
         }
-        [Int8Kernel::Amx]
+        [Int8Kernel::Amx, Int8Kernel::Avx2]
             .into_iter()
             .find(|k| k.is_supported())
             .unwrap_or(Int8Kernel::Portable)
@@ -277,6 +280,13 @@ impl Int8Kernel {
             }
             #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
             Int8Kernel::Amx => false,
+            #[cfg(target_arch = "x86_64")]
+            Int8Kernel::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Int8Kernel::Avx2 => false,
         }
     }
 
@@ -284,6 +294,7 @@ impl Int8Kernel {
     pub fn name(self) -> &'static str {
         match self {
             Int8Kernel::Amx => "amx-int8",
+            Int8Kernel::Avx2 => "int8-avx2",
             Int8Kernel::Portable => "int8-portable",
         }
     }
@@ -302,6 +313,9 @@ impl Int8Kernel {
             // SAFETY: `Amx` is only used after `is_supported` (AVX-512F/BW), and the slice
             // lengths are checked above.
             Int8Kernel::Amx => unsafe { super::amx_int8::quantize(x, rows, cols, out, scales) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Avx2` is only used after `is_supported`; the lengths are checked.
+            Int8Kernel::Avx2 => unsafe { super::avx2_int8::quantize(x, rows, cols, out, scales) },
             _ => quantize_portable(x, rows, cols, out, scales),
         }
     }
@@ -328,6 +342,9 @@ impl Int8Kernel {
             #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
             // SAFETY: `Amx` is only used after `is_supported`; the lengths are checked.
             Int8Kernel::Amx => unsafe { super::amx_int8::matmul(x, x_scales, rows, w, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `quantize`.
+            Int8Kernel::Avx2 => unsafe { super::avx2_int8::matmul(x, x_scales, rows, w, out) },
             _ => matmul_portable(x, x_scales, rows, w, out),
         }
     }
@@ -352,6 +369,9 @@ impl Int8Kernel {
             #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
             // SAFETY: as in `matmul`.
             Int8Kernel::Amx => unsafe { super::amx_int8::swiglu(x, x_scales, rows, w, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `quantize`.
+            Int8Kernel::Avx2 => unsafe { super::avx2_int8::swiglu(x, x_scales, rows, w, out) },
             _ => swiglu_portable(x, x_scales, rows, w, out),
         }
     }
@@ -360,11 +380,13 @@ impl Int8Kernel {
 /// `SiLU(g) = g / (1 + exp(-g))` with the exp polynomial of the AVX-512 kernels
 /// (Cephes, degree 6, argument clamped to +-100), step for step in scalar f32, so the
 /// portable and the AMX epilogues agree to the bit.
+#[inline]
 pub fn silu_exact(g: f32) -> f32 {
     g / (1.0 + exp_poly(-g))
 }
 
 /// The scalar twin of `avx512::exp` (same constants, fused multiply-adds, rounding).
+#[inline]
 fn exp_poly(x: f32) -> f32 {
     let x = x.clamp(-100.0, 100.0);
     let n = (x * std::f32::consts::LOG2_E).round_ties_even();
@@ -385,6 +407,7 @@ fn exp_poly(x: f32) -> f32 {
 }
 
 /// `y * 2^n` rounded once, as `vscalefps` (|n| <= 145 here, `y` in [0.5, 2]).
+#[inline]
 fn scalef(y: f32, n: i32) -> f32 {
     let pow2 = |n: i32| -> f32 {
         if n >= -126 {
@@ -394,13 +417,22 @@ fn scalef(y: f32, n: i32) -> f32 {
         }
     };
     match n {
-        // 2^n itself overflows: y * 2 is exact, then one rounding.
-        128.. => (y * 2.0) * pow2((n - 1).min(127)),
+        // 2^128 is not an f32: y * 2 is exact, then one rounding.
+        128 => (y * 2.0) * pow2(127),
+        // y >= 0.5, so y * 2^n overflows.
+        129.. => y * f32::INFINITY,
         _ => y * pow2(n),
     }
 }
 
-fn quantize_portable(x: &[f32], rows: usize, cols: usize, out: &mut [i8], scales: &mut [f32]) {
+#[inline(always)]
+pub(super) fn quantize_portable(
+    x: &[f32],
+    rows: usize,
+    cols: usize,
+    out: &mut [i8],
+    scales: &mut [f32],
+) {
     let stride = int8_row_stride(cols);
     for r in 0..rows {
         let src = &x[r * cols..(r + 1) * cols];
@@ -478,7 +510,7 @@ mod tests {
 
     /// The int8 kernels this CPU runs, announced (FAILPATCH_REQUIRE_KERNELS applies).
     fn kernels() -> Vec<Int8Kernel> {
-        let all = [Int8Kernel::Amx, Int8Kernel::Portable];
+        let all = [Int8Kernel::Amx, Int8Kernel::Avx2, Int8Kernel::Portable];
         super::super::test_kernels::int8_kernels("int8 unit tests", &all)
     }
 
@@ -646,7 +678,9 @@ mod tests {
                 "{g}: {got} vs {want}"
             );
         }
-        for g in [-1e4f32, -200.0, -88.8, -87.0, 88.8, 200.0] {
+        for g in [
+            -1e4f32, -200.0, -99.0, -89.5, -88.8, -88.5, -87.0, 88.8, 200.0,
+        ] {
             let want = (g as f64 / (1.0 + (-g as f64).exp())) as f32;
             assert!(
                 (silu_exact(g) - want).abs() <= 1e-6 * (1.0 + want.abs()),

@@ -12,10 +12,14 @@
 //! The opt-in bf16 path ([`Bf16Kernel`], [`PackedBf16Matrix`], [`PackedBf16GateUp`])
 //! keeps bf16 copies of the weights in a k-pair layout that is both the AVX512-BF16
 //! `vdpbf16ps` operand and the AMX-BF16 B tile, with f32 accumulation; see the `bf16`
-//! module docs.
+//! module docs. The opt-in int8 path ([`Int8Kernel`], [`PackedInt8Matrix`],
+//! [`PackedInt8GateUp`]) quantizes weights per output channel and activations per row
+//! and sums exactly in i32 (AMX-INT8 tiles, AVX2 or portable loops, bit-identical); see
+//! the `int8` module docs.
 
 mod amx_bf16;
 mod amx_int8;
+mod avx2_int8;
 mod avx512;
 mod avx512_bf16;
 mod bf16;
