@@ -41,14 +41,18 @@ pub enum Precision {
     Bf16,
     /// int8 weights (symmetric, one scale per output channel, quantized when the
     /// patcher is created) and int8 activations (`Z` and the SwiGLU layer, one scale
-    /// per row, per call), summed exactly in i32 (AMX-INT8 tiles, else a portable
-    /// kernel with bit-identical results): half the weight bytes of bf16. Relative
-    /// (Frobenius) error of `dZ` about 1.6e-2 on the paper shapes (see int8_patch.rs).
+    /// per row, per call), summed exactly in i32 (AMX-INT8 tiles, else AVX2, else
+    /// portable, all bit-identical): half the weight bytes of bf16. Relative
+    /// (Frobenius) error against f32 on the random paper-shaped REB: `dZ` 2.6e-2 (most
+    /// of it from quantizing the SwiGLU layer), `Z'` and `v` 1.6e-3; on a trained
+    /// synthetic REB `dZ` 9e-3 (runtime/tests/int8_patch.rs,
+    /// trainer/tests/int8_synthetic.rs).
     Int8,
 }
 
 impl Precision {
-    /// The name used on the command line and in benchmark tables (`f32`, `bf16`).
+    /// The name used on the command line and in benchmark tables (`f32`, `bf16`,
+    /// `int8`).
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
