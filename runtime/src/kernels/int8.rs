@@ -452,10 +452,12 @@ pub(super) fn quantize_portable(
 fn accumulate(x_row: &[i8], panel: &[QuadLane]) -> [i32; PANEL] {
     let mut acc = [0i32; PANEL];
     for (q, lane) in panel.iter().enumerate() {
-        let a = &x_row[4 * q..4 * q + 4];
+        let a: [i16; 4] = std::array::from_fn(|j| x_row[4 * q + j] as i16);
         for (c, acc_c) in acc.iter_mut().enumerate() {
             let w = &lane.0[4 * c..4 * c + 4];
-            *acc_c += (0..4).map(|j| a[j] as i32 * w[j] as i32).sum::<i32>();
+            // Products of two i8 fit i16; pairs of them fit i32 (the `pmaddwd` shape).
+            let pair = |j: usize| (a[j] * w[j] as i16) as i32 + (a[j + 1] * w[j + 1] as i16) as i32;
+            *acc_c += pair(0) + pair(2);
         }
     }
     acc
@@ -471,11 +473,12 @@ fn dequantized(x_row: &[i8], s_x: f32, w: &PackedInt8Matrix, p: usize) -> [f32; 
 
 fn matmul_portable(x: &[i8], x_scales: &[f32], rows: usize, w: &PackedInt8Matrix, out: &mut [f32]) {
     let (n, ldx) = (w.out_dim, int8_row_stride(w.in_dim));
-    for r in 0..rows {
-        let x_row = &x[r * ldx..][..4 * w.quads];
-        for p in 0..w.panels() {
+    // Panels outer: a panel stays in L1 over the rows.
+    for p in 0..w.panels() {
+        let cols = (n - p * PANEL).min(PANEL);
+        for r in 0..rows {
+            let x_row = &x[r * ldx..][..4 * w.quads];
             let y = dequantized(x_row, x_scales[r], w, p);
-            let cols = (n - p * PANEL).min(PANEL);
             out[r * n + p * PANEL..][..cols].copy_from_slice(&y[..cols]);
         }
     }
@@ -484,12 +487,12 @@ fn matmul_portable(x: &[i8], x_scales: &[f32], rows: usize, w: &PackedInt8Matrix
 fn swiglu_portable(x: &[i8], x_scales: &[f32], rows: usize, w: &PackedInt8GateUp, out: &mut [f32]) {
     let (n, ldx) = (w.hidden_dim, int8_row_stride(w.in_dim()));
     let m = &w.interleaved;
-    for r in 0..rows {
-        let x_row = &x[r * ldx..][..4 * m.quads];
-        for p in 0..n.div_ceil(PANEL) {
+    for p in 0..n.div_ceil(PANEL) {
+        let cols = (n - p * PANEL).min(PANEL);
+        for r in 0..rows {
+            let x_row = &x[r * ldx..][..4 * m.quads];
             let g = dequantized(x_row, x_scales[r], m, 2 * p);
             let u = dequantized(x_row, x_scales[r], m, 2 * p + 1);
-            let cols = (n - p * PANEL).min(PANEL);
             for (c, o) in out[r * n + p * PANEL..][..cols].iter_mut().enumerate() {
                 *o = silu_exact(g[c]) * u[c];
             }
