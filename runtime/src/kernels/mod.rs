@@ -6,8 +6,8 @@
 //! computes `Y = X W^T` for a block of rows of `X` (`[rows, in]`, row-major).
 //!
 //! The kernel is chosen once ([`Kernel::detect`]), never per call: AVX-512F where the
-//! CPU has it, otherwise a portable kernel (compiled for AVX2+FMA when available, else
-//! the baseline target). No kernel allocates.
+//! CPU has it, else AVX2+FMA micro-kernels, otherwise portable loops for the baseline
+//! target. No kernel allocates.
 //!
 //! The opt-in bf16 path ([`Bf16Kernel`], [`PackedBf16Matrix`], [`PackedBf16GateUp`])
 //! keeps bf16 copies of the weights in a k-pair layout that is both the AVX512-BF16
@@ -15,6 +15,7 @@
 //! module docs.
 
 mod amx_bf16;
+mod avx2;
 mod avx512;
 mod avx512_bf16;
 mod bf16;
@@ -163,7 +164,8 @@ impl PackedGateUp {
 pub enum Kernel {
     /// AVX-512F micro-kernels (10 rows x 32 columns per tile), FMA with broadcast loads.
     Avx512,
-    /// The portable loops compiled for AVX2+FMA.
+    /// AVX2+FMA micro-kernels (6 rows x 16 columns per tile; 3 rows x gate and up for
+    /// SwiGLU).
     Avx2,
     /// Portable Rust loops the compiler vectorises for the baseline target.
     Portable,
@@ -230,7 +232,7 @@ impl Kernel {
             Kernel::Avx512 => unsafe { avx512::matmul(x, rows, w, bias, out) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for AVX2 and FMA.
-            Kernel::Avx2 => unsafe { portable::matmul_avx2(x, rows, w, bias, out) },
+            Kernel::Avx2 => unsafe { avx2::matmul(x, rows, w, bias, out) },
             _ => portable::matmul(x, rows, w, bias, out),
         }
     }
@@ -249,7 +251,7 @@ impl Kernel {
             Kernel::Avx512 => unsafe { avx512::swiglu(x, rows, w, out) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as in `matmul`.
-            Kernel::Avx2 => unsafe { portable::swiglu_avx2(x, rows, w, out) },
+            Kernel::Avx2 => unsafe { avx2::swiglu(x, rows, w, out) },
             _ => portable::swiglu(x, rows, w, out),
         }
     }

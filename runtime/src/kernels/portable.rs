@@ -1,6 +1,5 @@
 //! Portable kernels over the same packed layout: 4 rows x 1 panel per tile, written so
-//! the compiler vectorises the 16-column lane loop. `*_avx2` are the same code compiled
-//! for AVX2+FMA.
+//! the compiler vectorises the 16-column lane loop for the baseline target.
 
 use super::{silu, Lane, PackedGateUp, PackedMatrix, PANEL};
 
@@ -70,31 +69,5 @@ pub fn matmul(x: &[f32], rows: usize, w: &PackedMatrix, bias: Option<&[f32]>, ou
 
 /// `out = SiLU(x G^T) * (x U^T)` for the baseline target.
 pub fn swiglu(x: &[f32], rows: usize, w: &PackedGateUp, out: &mut [f32]) {
-    swiglu_body(x, rows, w, out)
-}
-
-/// [`matmul`] compiled for AVX2+FMA.
-///
-/// # Safety
-/// The CPU supports AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-pub unsafe fn matmul_avx2(
-    x: &[f32],
-    rows: usize,
-    w: &PackedMatrix,
-    bias: Option<&[f32]>,
-    out: &mut [f32],
-) {
-    matmul_body(x, rows, w, bias, out)
-}
-
-/// [`swiglu`] compiled for AVX2+FMA.
-///
-/// # Safety
-/// The CPU supports AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-pub unsafe fn swiglu_avx2(x: &[f32], rows: usize, w: &PackedGateUp, out: &mut [f32]) {
     swiglu_body(x, rows, w, out)
 }
