@@ -316,16 +316,21 @@ fn patch(c: &mut Criterion) {
                 .expect("valid input")
         })
     });
-    for (name, route_mode, precision) in [
-        ("null", RouteMode::Null, Precision::F32),
-        ("expert1", RouteMode::Expert(1), Precision::F32),
-        ("expert1_bf16", RouteMode::Expert(1), Precision::Bf16),
+    // `_t2`: the expert split across the caller and one pre-spawned worker.
+    for (name, route_mode, precision, threads) in [
+        ("null", RouteMode::Null, Precision::F32, 1),
+        ("expert1", RouteMode::Expert(1), Precision::F32, 1),
+        ("expert1_bf16", RouteMode::Expert(1), Precision::Bf16, 1),
+        ("expert1_t2", RouteMode::Expert(1), Precision::F32, 2),
+        ("expert1_bf16_t2", RouteMode::Expert(1), Precision::Bf16, 2),
     ] {
         let options = PatcherOptions {
             max_rows: H,
             max_patch_norm: None,
             route_mode,
             precision,
+            threads,
+            ..PatcherOptions::default()
         };
         let mut patcher = Patcher::with_options(Arc::clone(&reb), options).expect("valid options");
         let kernel = match precision {

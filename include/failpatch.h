@@ -259,6 +259,25 @@ struct fp_patcher_options {
    * Clamp each row's `||dZ||` to this (finite, > 0); 0 = no clamp.
    */
   float max_patch_norm;
+  /**
+   * Threads that compute an expert route, the caller's included (default 1): the
+   * patcher spawns `threads - 1` workers, each computing `1/threads` of the expert.
+   * Fields from here on were added in 0.x (ABI 2); an older caller's struct ends here.
+   */
+  uint32_t threads;
+  /**
+   * Pin worker `i` (1..threads) to CPU `worker_cpu + i - 1`; -1 = not pinned.
+   */
+  int32_t worker_cpu;
+  /**
+   * SCHED_FIFO priority of the workers (1..=99); 0 = the creating thread's policy.
+   */
+  int32_t worker_fifo_priority;
+  /**
+   * How long an idle worker polls for the next call before it parks, in us (default
+   * 200); `fp_patcher_wake_workers` makes it poll again.
+   */
+  uint32_t worker_spin_us;
 };
 
 /**
@@ -839,11 +858,20 @@ struct fp_patcher_options fp_patcher_options_default(void);
  * Creates a patcher for `reb` with `options` (NULL = the defaults). One thread at a
  * time; free with `fp_patcher_free`. `FP_STATUS_INVALID_ARGUMENT` for 0 rows, an
  * unknown precision or route mode, an expert outside 1..=K, a negative or non-finite
- * `max_patch_norm`, or a `struct_size` smaller than the first `fp_patcher_options`.
+ * `max_patch_norm`, 0 or too many `threads` (at most 16 and d_e / 32), or a `struct_size`
+ * that is not a published `fp_patcher_options` layout; `FP_STATUS_PERMISSION` when a
+ * worker may not be pinned or run under SCHED_FIFO (nothing is created).
  */
 enum fp_status fp_patcher_new_with_options(const struct fp_reb *reb,
                                            const struct fp_patcher_options *options,
                                            struct fp_patcher **out);
+
+/**
+ * Makes a multi-thread patcher's parked workers poll again (for `worker_spin_us`),
+ * e.g. when the step's forward pass starts, so their wake-up hides behind it. A no-op
+ * with one thread; safe to call from the patcher's thread only, like `fp_patcher_patch`.
+ */
+enum fp_status fp_patcher_wake_workers(const struct fp_patcher *patcher);
 
 /**
  * Frees a patcher (NULL is a no-op).

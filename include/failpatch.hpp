@@ -315,6 +315,23 @@ class PatcherOptions {
     raw_.max_patch_norm = norm;
     return *this;
   }
+  /// Split an expert route over `n` threads (the caller's and n - 1 workers), worker i
+  /// pinned to CPU `first_worker_cpu + i - 1` (-1 = not pinned).
+  PatcherOptions &threads(uint32_t n, int32_t first_worker_cpu = -1) noexcept {
+    raw_.threads = n;
+    raw_.worker_cpu = first_worker_cpu;
+    return *this;
+  }
+  /// The workers' SCHED_FIFO priority (1..=99; 0 = the creating thread's policy).
+  PatcherOptions &worker_fifo_priority(int32_t priority) noexcept {
+    raw_.worker_fifo_priority = priority;
+    return *this;
+  }
+  /// How long an idle worker polls before it parks, in microseconds.
+  PatcherOptions &worker_spin_us(uint32_t us) noexcept {
+    raw_.worker_spin_us = us;
+    return *this;
+  }
 
   const fp_patcher_options &raw() const noexcept { return raw_; }
   fp_patcher_options &raw() noexcept { return raw_; }
@@ -592,6 +609,9 @@ class Patcher {
                                      action_out.size(), detail::or_null(hidden_out),
                                      hidden_out.size(), info));
   }
+
+  /// Makes parked workers poll again ahead of the next patch (a no-op with one thread).
+  Status wake_workers(nothrow_t) noexcept { return Status(::fp_patcher_wake_workers(get())); }
 
 #if FAILPATCH_HPP_EXCEPTIONS
   static Patcher create(const Reb &reb, const PatcherOptions &options = PatcherOptions()) {

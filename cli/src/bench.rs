@@ -292,6 +292,7 @@ fn bench_scenarios(
         let mut time_patch = |results: &mut Results,
                               mode: RouteMode,
                               precision: Precision,
+                              threads: usize,
                               z: &[f32]|
          -> Result<(), String> {
             let options = PatcherOptions {
@@ -299,6 +300,8 @@ fn bench_scenarios(
                 max_patch_norm: None,
                 route_mode: mode,
                 precision,
+                threads,
+                ..PatcherOptions::default()
             };
             let mut patcher =
                 Patcher::with_options(reb.clone(), options).map_err(|e| e.to_string())?;
@@ -314,11 +317,11 @@ fn bench_scenarios(
                     .map(drop)
                     .map_err(|e| e.to_string())
             })?;
-            results.report(label, "failpatch", 1, route, &mut samples, deadline);
+            results.report(label, "failpatch", threads, route, &mut samples, deadline);
             Ok(())
         };
         if wants(Scenario::PatchNull) {
-            time_patch(results, RouteMode::Null, Precision::F32, &null.z)?;
+            time_patch(results, RouteMode::Null, Precision::F32, 1, &null.z)?;
         }
         let peers = &mut peers;
         let mut ort = |results: &mut Results, variant, z: &[f32]| {
@@ -326,17 +329,19 @@ fn bench_scenarios(
         };
         ort(results, OnnxVariant::Top1, &null.z)?;
         ort(results, OnnxVariant::Top1Gather, &null.z)?;
-        if wants(Scenario::PatchExpert) {
-            time_patch(
-                results,
-                RouteMode::Expert(expert_route),
-                Precision::F32,
-                &expert.z,
-            )?;
-        }
-        if wants(Scenario::PatchExpertBf16) {
-            let mode = RouteMode::Expert(expert_route);
-            time_patch(results, mode, Precision::Bf16, &expert.z)?;
+        // One thread, then every core (the expert split across the patcher's workers),
+        // beside ONNX Runtime at the same thread counts.
+        let mode = RouteMode::Expert(expert_route);
+        for threads in [1, all_threads]
+            .into_iter()
+            .take(1 + usize::from(all_threads > 1))
+        {
+            if wants(Scenario::PatchExpert) {
+                time_patch(results, mode, Precision::F32, threads, &expert.z)?;
+            }
+            if wants(Scenario::PatchExpertBf16) {
+                time_patch(results, mode, Precision::Bf16, threads, &expert.z)?;
+            }
         }
         ort(results, OnnxVariant::Top1, &expert.z)?;
         ort(results, OnnxVariant::Top1Gather, &expert.z)?;

@@ -142,6 +142,13 @@ enum Command {
         /// Pin the serving thread to this CPU.
         #[arg(long)]
         cpu: Option<usize>,
+        /// Threads that compute an expert route, the serving thread included (each
+        /// streams 1/N of the expert's weights; the workers inherit --rt-priority).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Pin patch worker i (1..threads) to CPU WORKER_CPU + i - 1.
+        #[arg(long)]
+        worker_cpu: Option<usize>,
         /// Serve under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE).
         #[arg(long)]
         rt_priority: Option<i32>,
@@ -339,6 +346,8 @@ fn main() -> ExitCode {
             poll_us,
             arm_window_ms,
             cpu,
+            threads,
+            worker_cpu,
             rt_priority,
             lock_memory,
             hold_cpu_dma_latency,
@@ -357,6 +366,8 @@ fn main() -> ExitCode {
                 precision,
                 poll_max: Duration::from_micros(poll_us),
                 arm_window: Duration::from_millis(arm_window_ms),
+                threads,
+                worker_cpu,
             },
         ),
         Command::Bench(args) => bench(&args),
@@ -736,6 +747,7 @@ fn patch(
         max_patch_norm,
         route_mode: RouteMode::Top1,
         precision,
+        ..PatcherOptions::default()
     };
     let mut patcher = Patcher::with_options(reb.clone(), options).map_err(|e| e.to_string())?;
     let mut patched = vec![0.0; rows * dim];

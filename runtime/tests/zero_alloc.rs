@@ -1,5 +1,7 @@
 //! `Patcher::patch` performs zero heap allocations: counted by a global allocator that
-//! tallies every allocation made on the calling thread.
+//! tallies every allocation made in the process (the calling thread and, with
+//! `threads > 1`, the patcher's workers). This file holds one test, so nothing else
+//! allocates while it counts.
 
 use failpatch::kernels::Bf16Kernel;
 use failpatch::reb::InitOptions;
@@ -10,7 +12,7 @@ use std::sync::Arc;
 mod counting_alloc;
 #[path = "common/kernels.rs"]
 mod kernels;
-use counting_alloc::allocations;
+use counting_alloc::{allocations, process_allocations};
 
 #[test]
 fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
@@ -60,15 +62,19 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
             RouteMode::Expert(1),
             RouteMode::Expert(4),
         ] {
-            for max_patch_norm in [None, Some(0.01)] {
+            // Two threads split d_e = 176 into 96 + 80 columns (the 80-column shard's
+            // down projection takes the non-AMX path); three into 64 + 64 + 48.
+            for (max_patch_norm, threads) in [(None, 1), (Some(0.01), 1), (None, 2), (None, 3)] {
                 let opts = PatcherOptions {
                     max_rows: 50,
                     max_patch_norm,
                     route_mode,
                     precision,
+                    threads,
+                    ..PatcherOptions::default()
                 };
                 let mut patcher = Patcher::with_options(reb.clone(), opts).unwrap();
-                let before = allocations();
+                let before = process_allocations();
                 let mut routes = 0;
                 for rows in [50, 1, 25, 50] {
                     let info = patcher
@@ -95,18 +101,25 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
                 // The error paths allocate nothing either.
                 assert!(patcher.patch(&nan, 50, d, Some(&mut action), None).is_err());
                 assert!(patcher.patch(&z, 51, d, None, None).is_err());
-                let during = allocations() - before;
+                let during = process_allocations() - before;
                 assert_eq!(
                     during, 0,
-                    "{kernel} {route_mode:?} {max_patch_norm:?}: {during} allocations"
+                    "{kernel} {route_mode:?} {max_patch_norm:?} threads {threads}: {during} allocations"
                 );
                 std::hint::black_box(routes);
             }
         }
     }
-    // The counter works: a Vec allocates.
-    let before = allocations();
+    // The counters work: a Vec allocates, here and on another thread.
+    let before = (allocations(), process_allocations());
     std::hint::black_box(vec![1u8; 16]);
-    assert_eq!(allocations() - before, 1);
+    assert_eq!(allocations() - before.0, 1);
+    assert_eq!(process_allocations() - before.1, 1);
+    let on_another_thread = std::thread::spawn(|| {
+        let before = process_allocations();
+        std::hint::black_box(vec![1u8; 16]);
+        process_allocations() - before
+    });
+    assert_eq!(on_another_thread.join().unwrap(), 1);
     drop(reb);
 }

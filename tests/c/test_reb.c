@@ -16,6 +16,7 @@
 
 #include <math.h>
 #include <pthread.h>
+#include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -445,6 +446,20 @@ static void test_patcher_options(fp_reb *reb, const outputs *expected) {
     CHECK(sqrt(n2) <= 1e-3 * (1 + 1e-3), "row %d moved by %g > max_patch_norm", r, sqrt(n2));
   }
 
+  /* The first layout (ending before `threads`) is read as one thread with the defaults;
+   * a one-thread patcher's fp_patcher_wake_workers is a no-op. */
+  CHECK(opt.threads == 1 && opt.worker_cpu == -1 && opt.worker_fifo_priority == 0,
+        "unexpected thread defaults");
+  opt = fp_patcher_options_default();
+  opt.max_rows = ROWS;
+  opt.struct_size = offsetof(fp_patcher_options, threads);
+  opt.threads = 99; /* past the caller's struct: never read */
+  p = NULL;
+  CHECK_STATUS(fp_patcher_new_with_options(reb, &opt, &p), FP_STATUS_OK);
+  CHECK_STATUS(fp_patcher_wake_workers(p), FP_STATUS_OK);
+  fp_patcher_free(p);
+  CHECK_STATUS(fp_patcher_wake_workers(NULL), FP_STATUS_NULL_POINTER);
+
   /* NULL options are the defaults; invalid options create nothing. */
   p = NULL;
   CHECK_STATUS(fp_patcher_new_with_options(reb, NULL, &p), FP_STATUS_OK);
@@ -455,8 +470,8 @@ static void test_patcher_options(fp_reb *reb, const outputs *expected) {
   struct {
     const char *what;
     fp_patcher_options o;
-  } bad[6];
-  for (int i = 0; i < 6; i++) bad[i].o = fp_patcher_options_default();
+  } bad[9];
+  for (int i = 0; i < 9; i++) bad[i].o = fp_patcher_options_default();
   bad[0].what = "struct_size too small";
   bad[0].o.struct_size = sizeof(fp_patcher_options) - 1;
   bad[1].what = "unknown precision";
@@ -470,14 +485,21 @@ static void test_patcher_options(fp_reb *reb, const outputs *expected) {
   bad[4].o.max_patch_norm = -1.0f;
   bad[5].what = "0 rows";
   bad[5].o.max_rows = 0;
-  for (int i = 0; i < 6; i++) {
+  bad[6].what = "0 threads";
+  bad[6].o.threads = 0;
+  bad[7].what = "2 threads for d_e = 24 (shards are 32 columns)";
+  bad[7].o.threads = 2;
+  bad[8].what = "worker_cpu -2";
+  bad[8].o.threads = 1;
+  bad[8].o.worker_cpu = -2;
+  for (int i = 0; i < 9; i++) {
     p = NULL;
     CHECK_STATUS(fp_patcher_new_with_options(reb, &bad[i].o, &p), FP_STATUS_INVALID_ARGUMENT);
     CHECK(p == NULL, "%s: a patcher was created", bad[i].what);
     CHECK(fp_last_error()[0] != '\0', "%s: no message", bad[i].what);
   }
   printf("test_reb: fp_patcher_new_with_options: defaults == fp_patcher_new, bf16 dZ %.2e off f32, "
-         "forced routes, norm clamp, 6 invalid options refused\n",
+         "forced routes, norm clamp, first layout read, 9 invalid options refused\n",
          sqrt(num / den));
 }
 

@@ -5,7 +5,10 @@ use super::{
     versioned, write_sized,
 };
 use crate::kernels::{Bf16Kernel, Kernel};
-use crate::reb::{PatchError, Patcher, PatcherOptions, Precision, Reb, RouteMode, WeightDtype};
+use crate::reb::{
+    PatchError, Patcher, PatcherError, PatcherOptions, PoolError, Precision, Reb, RouteMode,
+    WeightDtype,
+};
 use crate::status::{load_status, patch_status};
 use std::ffi::{c_char, CStr};
 use std::sync::Arc;
@@ -99,6 +102,17 @@ pub struct fp_patcher_options {
     pub expert: u32,
     /// Clamp each row's `||dZ||` to this (finite, > 0); 0 = no clamp.
     pub max_patch_norm: f32,
+    /// Threads that compute an expert route, the caller's included (default 1): the
+    /// patcher spawns `threads - 1` workers, each computing `1/threads` of the expert.
+    /// Fields from here on were added in 0.x (ABI 2); an older caller's struct ends here.
+    pub threads: u32,
+    /// Pin worker `i` (1..threads) to CPU `worker_cpu + i - 1`; -1 = not pinned.
+    pub worker_cpu: i32,
+    /// SCHED_FIFO priority of the workers (1..=99); 0 = the creating thread's policy.
+    pub worker_fifo_priority: i32,
+    /// How long an idle worker polls for the next call before it parks, in us (default
+    /// 200); `fp_patcher_wake_workers` makes it poll again.
+    pub worker_spin_us: u32,
 }
 versioned!(fp_patcher_options);
 
@@ -210,6 +224,10 @@ pub extern "C" fn fp_patcher_options_default() -> fp_patcher_options {
         route_mode: FP_ROUTE_TOP1,
         expert: 0,
         max_patch_norm: 0.0,
+        threads: 1,
+        worker_cpu: -1,
+        worker_fifo_priority: 0,
+        worker_spin_us: 200,
     }
 }
 
@@ -220,9 +238,10 @@ pub extern "C" fn fp_patcher_options_default() -> fp_patcher_options {
 pub(super) unsafe fn patcher_options(
     options: *const fp_patcher_options,
 ) -> Result<PatcherOptions, fp_status> {
-    let size = std::mem::size_of::<fp_patcher_options>();
+    // The first published layout ended at `threads`.
+    let first = std::mem::offset_of!(fp_patcher_options, threads);
     let defaults = fp_patcher_options_default();
-    let o = unsafe { read_sized(options, defaults, size, "fp_patcher_options") }?;
+    let o = unsafe { read_sized(options, defaults, first, "fp_patcher_options") }?;
     let invalid = |m: String| Err(fail(fp_status::FP_STATUS_INVALID_ARGUMENT, m));
     let precision = match o.precision {
         FP_PRECISION_F32 => Precision::F32,
@@ -240,18 +259,29 @@ pub(super) unsafe fn patcher_options(
         m => return invalid(format!("options.route_mode {m} is not an FP_ROUTE_* value")),
     };
     let max_patch_norm = (o.max_patch_norm != 0.0).then_some(o.max_patch_norm);
+    let worker_cpu = match o.worker_cpu {
+        -1 => None,
+        cpu if cpu >= 0 => Some(cpu as usize),
+        cpu => return invalid(format!("options.worker_cpu {cpu} is neither -1 nor a CPU")),
+    };
     Ok(PatcherOptions {
         max_rows: o.max_rows,
         max_patch_norm,
         route_mode,
         precision,
+        threads: o.threads as usize,
+        worker_cpu,
+        worker_fifo_priority: (o.worker_fifo_priority != 0).then_some(o.worker_fifo_priority),
+        worker_spin: std::time::Duration::from_micros(o.worker_spin_us.into()),
     })
 }
 
 /// Creates a patcher for `reb` with `options` (NULL = the defaults). One thread at a
 /// time; free with `fp_patcher_free`. `FP_STATUS_INVALID_ARGUMENT` for 0 rows, an
 /// unknown precision or route mode, an expert outside 1..=K, a negative or non-finite
-/// `max_patch_norm`, or a `struct_size` smaller than the first `fp_patcher_options`.
+/// `max_patch_norm`, 0 or too many `threads` (at most 16 and d_e / 32), or a `struct_size`
+/// that is not a published `fp_patcher_options` layout; `FP_STATUS_PERMISSION` when a
+/// worker may not be pinned or run under SCHED_FIFO (nothing is created).
 #[no_mangle]
 pub unsafe extern "C" fn fp_patcher_new_with_options(
     reb: *const fp_reb,
@@ -262,9 +292,28 @@ pub unsafe extern "C" fn fp_patcher_new_with_options(
         let reb = unsafe { need(reb, "reb") }?;
         let out = unsafe { need_mut(out, "out") }?;
         let options = unsafe { patcher_options(options) }?;
-        let patcher = Patcher::with_options(reb.reb.clone(), options)
-            .map_err(|e| fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e))?;
+        let patcher = Patcher::with_options(reb.reb.clone(), options).map_err(|e| {
+            let status = match e {
+                PatcherError::Pool(PoolError::Worker {
+                    not_permitted: true,
+                    ..
+                }) => fp_status::FP_STATUS_PERMISSION,
+                _ => fp_status::FP_STATUS_INVALID_ARGUMENT,
+            };
+            fail(status, e)
+        })?;
         give(out, fp_patcher { patcher });
+        Ok(())
+    })
+}
+
+/// Makes a multi-thread patcher's parked workers poll again (for `worker_spin_us`),
+/// e.g. when the step's forward pass starts, so their wake-up hides behind it. A no-op
+/// with one thread; safe to call from the patcher's thread only, like `fp_patcher_patch`.
+#[no_mangle]
+pub unsafe extern "C" fn fp_patcher_wake_workers(patcher: *const fp_patcher) -> fp_status {
+    checked(|| {
+        unsafe { need(patcher, "patcher") }?.patcher.wake_workers();
         Ok(())
     })
 }

@@ -208,6 +208,7 @@ impl Reb {
             kernel,
             bf16_kernel: Bf16Kernel::detect(),
             bf16_experts: std::sync::OnceLock::new(),
+            split_experts: Default::default(),
         })
     }
 }

@@ -9,6 +9,8 @@ mod init;
 mod load;
 pub mod onnx_export;
 mod patcher;
+mod pool;
+mod split;
 
 pub use init::{encode, reb_bytes, InitError, InitOptions, NamedTensor, Rng, WeightDtype};
 pub use load::{decode_weights, LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
@@ -17,11 +19,13 @@ pub use patcher::{
     ParsePrecisionError, PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Precision,
     RouteMode, MAX_ROUTES,
 };
+pub use pool::{PoolError, MAX_THREADS};
 
 use crate::kernels::{
     Bf16Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedMatrix,
 };
-use std::sync::OnceLock;
+use split::SplitExperts;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// The dimensions of a REB, derived from its tensor shapes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -114,6 +118,8 @@ pub struct Reb {
     bf16_kernel: Bf16Kernel,
     /// bf16 copies of the experts, packed when the first bf16 patcher is created.
     bf16_experts: OnceLock<Vec<Bf16Expert>>,
+    /// The experts split for multi-thread patchers, one entry per thread count asked for.
+    split_experts: Mutex<Vec<Arc<SplitExperts>>>,
 }
 
 impl Reb {
@@ -174,6 +180,21 @@ impl Reb {
                 })
                 .collect()
         })
+    }
+
+    /// The experts split into `parts` column shards for a `parts`-thread patcher (built on
+    /// first use for that count, then shared; see [`split`]).
+    pub(crate) fn split_experts(&self, parts: usize) -> Arc<SplitExperts> {
+        let mut cache = self
+            .split_experts
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(found) = cache.iter().find(|s| s.parts() == parts) {
+            return Arc::clone(found);
+        }
+        let split = Arc::new(SplitExperts::new(parts, self.dims.expert_dim));
+        cache.push(Arc::clone(&split));
+        split
     }
 
     /// The dtype the expert weights are stored in (that of the file's largest tensor;

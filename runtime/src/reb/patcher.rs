@@ -3,11 +3,20 @@
 //! A [`Patcher`] owns scratch for up to `max_rows` rows, allocated in [`Patcher::new`],
 //! so [`Patcher::patch`] performs no heap allocation and no syscall. It belongs to one
 //! thread at a time; the [`Reb`] it reads is shared.
+//!
+//! With [`PatcherOptions::threads`] `N > 1` an expert route is split across `N` threads
+//! (the caller and `N - 1` pre-spawned workers the patcher owns, see [`super::pool`]):
+//! each computes the expert over `1/N` of its hidden columns ([`super::split`]) and the
+//! caller sums the partial `dZ`s. The only syscalls are a futex wake per parked worker
+//! and, while waiting, `sched_yield`.
 
-use super::Reb;
+use super::pool::{PoolError, PoolOptions, WorkerPool};
+use super::split::{max_parts, SplitExperts};
+use super::{Bf16Expert, Expert, Reb};
 use crate::kernels::{bf16_row_stride, bf16_scratch_rows};
 use half::bf16;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// Size of the fixed route-probability arrays (contracts 3 and 4): K + 1 <= 16.
 pub const MAX_ROUTES: usize = 16;
@@ -78,6 +87,17 @@ pub struct PatcherOptions {
     pub route_mode: RouteMode,
     /// Arithmetic of the expert GEMMs (default f32).
     pub precision: Precision,
+    /// Threads that compute an expert route, the caller included (default 1; at most
+    /// [`super::MAX_THREADS`] and `d_e / 32` rounded up).
+    pub threads: usize,
+    /// Pin worker `i` (1..threads) to CPU `worker_cpu + i - 1` (default: not pinned).
+    pub worker_cpu: Option<usize>,
+    /// Run the workers under SCHED_FIFO at this priority (default: the creating thread's
+    /// policy, which they inherit).
+    pub worker_fifo_priority: Option<i32>,
+    /// How long an idle worker polls for the next call before it parks (default 200 us);
+    /// [`Patcher::wake_workers`] makes the workers poll again ahead of a call.
+    pub worker_spin: Duration,
 }
 
 impl Default for PatcherOptions {
@@ -87,6 +107,10 @@ impl Default for PatcherOptions {
             max_patch_norm: None,
             route_mode: RouteMode::Top1,
             precision: Precision::F32,
+            threads: 1,
+            worker_cpu: None,
+            worker_fifo_priority: None,
+            worker_spin: Duration::from_micros(200),
         }
     }
 }
@@ -108,6 +132,21 @@ pub enum PatcherError {
         /// The number of experts.
         num_experts: usize,
     },
+    /// More threads than the expert's hidden columns can be split over (32 each).
+    #[error(
+        "threads = {threads} is more than this REB's d_e = {expert_dim} can be split over ({max})"
+    )]
+    ThreadsExceedSplit {
+        /// Threads asked for.
+        threads: usize,
+        /// The REB's `d_e`.
+        expert_dim: usize,
+        /// The most threads it takes.
+        max: usize,
+    },
+    /// The worker threads could not be started or placed.
+    #[error(transparent)]
+    Pool(#[from] PoolError),
 }
 
 /// Why one patch call was rejected. Outputs are untouched whenever this is returned.
@@ -194,18 +233,28 @@ pub struct Patcher {
     pooled: Vec<f32>,
     /// `LN(h)` (`d`).
     normed: Vec<f32>,
-    /// The expert's SwiGLU layer (`max_rows * d_e`; f32 precision only).
-    expert_hidden: Vec<f32>,
     /// `Z` rounded to bf16 (`bf16_scratch_rows(max_rows) * bf16_row_stride(d)`; bf16
     /// precision only).
     hidden_bf16: Vec<bf16>,
-    /// The SwiGLU layer in bf16 (`bf16_scratch_rows(max_rows) * bf16_row_stride(d_e)`;
-    /// bf16 precision only). Its padding column stays zero.
-    expert_hidden_bf16: Vec<bf16>,
-    /// `dZ` (`max_rows * d`).
-    delta: Vec<f32>,
+    /// One per thread: the scratch of its share of an expert route.
+    parts: Vec<PartScratch>,
+    /// The experts cut into one shard per thread (None with one thread).
+    split: Option<Arc<SplitExperts>>,
+    /// The workers (none with one thread).
+    pool: WorkerPool,
     /// `Z'` when the caller does not ask for it (`max_rows * d`).
     patched: Vec<f32>,
+}
+
+/// The scratch of one thread's share of an expert route (its hidden columns).
+struct PartScratch {
+    /// Its columns of the SwiGLU layer (`max_rows * width`; f32 precision only).
+    expert_hidden: Vec<f32>,
+    /// The same in bf16 (`bf16_scratch_rows(max_rows) * bf16_row_stride(width)`; bf16
+    /// precision only). Its padding column stays zero.
+    expert_hidden_bf16: Vec<bf16>,
+    /// Its partial `dZ` (`max_rows * d`); part 0's becomes the whole `dZ`.
+    delta: Vec<f32>,
 }
 
 impl Patcher {
@@ -239,26 +288,72 @@ impl Patcher {
                 });
             }
         }
+        let threads = options.threads;
+        if threads == 0 || threads > super::MAX_THREADS {
+            return Err(PoolError::Threads(threads).into());
+        }
+        let max = max_parts(dims.expert_dim);
+        if threads > max {
+            return Err(PatcherError::ThreadsExceedSplit {
+                threads,
+                expert_dim: dims.expert_dim,
+                max,
+            });
+        }
         let (rows, d) = (options.max_rows, dims.hidden_dim);
+        // Pack and cut the experts now (once per REB and thread count), never in `patch`.
+        let split = (threads > 1).then(|| reb.split_experts(threads));
+        let widths: Vec<usize> = match &split {
+            Some(s) => s.ranges().iter().map(|r| r.len()).collect(),
+            None => vec![dims.expert_dim],
+        };
         let (f32_rows, bf16_rows) = match options.precision {
-            Precision::F32 => (rows, 0),
+            Precision::F32 => {
+                if let Some(s) = &split {
+                    s.f32(&reb.experts);
+                }
+                (rows, 0)
+            }
             Precision::Bf16 => {
-                // Pack the bf16 experts now (once per REB), never in `patch`.
-                reb.bf16_experts();
+                match &split {
+                    Some(s) => drop(s.bf16(&reb.experts)),
+                    None => drop(reb.bf16_experts()),
+                }
                 (0, bf16_scratch_rows(rows))
             }
         };
+        let parts = widths
+            .iter()
+            .map(|&width| PartScratch {
+                expert_hidden: vec![0.0; f32_rows * width],
+                expert_hidden_bf16: vec![bf16::ZERO; bf16_rows * bf16_row_stride(width)],
+                delta: vec![0.0; rows * d],
+            })
+            .collect();
+        let pool = WorkerPool::new(PoolOptions {
+            threads,
+            first_cpu: options.worker_cpu,
+            fifo_priority: options.worker_fifo_priority,
+            spin: options.worker_spin,
+        })?;
         Ok(Self {
             pooled: vec![0.0; d],
             normed: vec![0.0; d],
-            expert_hidden: vec![0.0; f32_rows * dims.expert_dim],
             hidden_bf16: vec![bf16::ZERO; bf16_rows * bf16_row_stride(d)],
-            expert_hidden_bf16: vec![bf16::ZERO; bf16_rows * bf16_row_stride(dims.expert_dim)],
-            delta: vec![0.0; rows * d],
+            parts,
+            split,
+            pool,
             patched: vec![0.0; rows * d],
             reb,
             options,
         })
+    }
+
+    /// Makes parked workers poll again (for [`PatcherOptions::worker_spin`]), e.g. when
+    /// the step's forward pass starts, so their wake-up hides behind it; a no-op with
+    /// one thread.
+    pub fn wake_workers(&self) {
+        self.pool.wake();
     }
 
     /// The REB this patcher applies.
@@ -319,36 +414,33 @@ impl Patcher {
             &hidden[..rows * d]
         } else {
             let index = info.route as usize - 1;
-            match self.options.precision {
-                Precision::F32 => {
-                    let expert = &reb.experts[index];
-                    let kernel = reb.kernel();
-                    kernel.swiglu(hidden, rows, &expert.gate_up, &mut self.expert_hidden);
-                    kernel.matmul(
-                        &self.expert_hidden,
+            let precision = self.options.precision;
+            if precision == Precision::Bf16 {
+                reb.bf16_kernel()
+                    .convert(hidden, rows, d, &mut self.hidden_bf16);
+            }
+            let hidden_bf16 = &self.hidden_bf16[..];
+            let split = self.split.as_deref();
+            self.pool
+                .run(&mut self.parts, &|part, scratch: &mut PartScratch| {
+                    expert_part(
+                        reb,
+                        split,
+                        precision,
+                        index,
+                        part,
+                        hidden,
+                        hidden_bf16,
                         rows,
-                        &expert.down,
-                        None,
-                        &mut self.delta,
-                    );
-                }
-                Precision::Bf16 => {
-                    let expert = &reb.bf16_experts()[index];
-                    let kernel = reb.bf16_kernel();
-                    kernel.convert(hidden, rows, d, &mut self.hidden_bf16);
-                    kernel.swiglu(
-                        &self.hidden_bf16,
-                        rows,
-                        &expert.gate_up,
-                        &mut self.expert_hidden_bf16,
-                    );
-                    kernel.matmul(
-                        &self.expert_hidden_bf16,
-                        rows,
-                        &expert.down,
-                        None,
-                        &mut self.delta,
-                    );
+                        scratch,
+                    )
+                });
+            // dZ = the sum of the parts' partial dZ.
+            let (delta, others) = self.parts.split_first_mut().expect("one part at least");
+            let delta = &mut delta.delta[..rows * d];
+            for other in others {
+                for (a, b) in delta.iter_mut().zip(&other.delta) {
+                    *a += b;
                 }
             }
             let dest = match hidden_out {
@@ -360,7 +452,7 @@ impl Patcher {
             for ((z_out, z), dz) in dest
                 .chunks_exact_mut(d)
                 .zip(hidden.chunks_exact(d))
-                .zip(self.delta.chunks_exact(d))
+                .zip(delta.chunks_exact(d))
             {
                 // `dot`'s 16 partial sums: a plain `sum` is one serial chain of 1024
                 // dependent adds per row (about 80 us for 50 rows).
@@ -434,6 +526,49 @@ impl Patcher {
             }
         }
         Ok(())
+    }
+}
+
+/// One thread's share of an expert route: the SwiGLU layer over its hidden columns, then
+/// its partial `dZ` (`scratch.delta`). `part` 0 of an unsplit patcher is the whole expert.
+#[allow(clippy::too_many_arguments)]
+fn expert_part(
+    reb: &Reb,
+    split: Option<&SplitExperts>,
+    precision: Precision,
+    index: usize,
+    part: usize,
+    hidden: &[f32],
+    hidden_bf16: &[bf16],
+    rows: usize,
+    scratch: &mut PartScratch,
+) {
+    match precision {
+        Precision::F32 => {
+            let expert: &Expert = match split {
+                Some(s) => &s.f32(&reb.experts)[index][part],
+                None => &reb.experts[index],
+            };
+            let kernel = reb.kernel();
+            kernel.swiglu(hidden, rows, &expert.gate_up, &mut scratch.expert_hidden);
+            kernel.matmul(
+                &scratch.expert_hidden,
+                rows,
+                &expert.down,
+                None,
+                &mut scratch.delta,
+            );
+        }
+        Precision::Bf16 => {
+            let expert: &Bf16Expert = match split {
+                Some(s) => &s.bf16(&reb.experts)[index][part],
+                None => &reb.bf16_experts()[index],
+            };
+            let kernel = reb.bf16_kernel();
+            let hidden_layer = &mut scratch.expert_hidden_bf16;
+            kernel.swiglu(hidden_bf16, rows, &expert.gate_up, hidden_layer);
+            kernel.matmul(hidden_layer, rows, &expert.down, None, &mut scratch.delta);
+        }
     }
 }
 

@@ -62,6 +62,11 @@ pub struct SidecarOptions {
     pub poll_max: Duration,
     /// How long a wake-up without a request (a client's `arm()`) keeps the server polling.
     pub arm_window: Duration,
+    /// Threads that compute an expert route, the serving thread included (1 by default;
+    /// [`crate::reb::PatcherOptions::threads`]). An `arm()` also wakes the workers.
+    pub threads: usize,
+    /// Pin patch worker `i` (1..threads) to CPU `worker_cpu + i - 1`.
+    pub worker_cpu: Option<usize>,
 }
 
 impl Default for SidecarOptions {
@@ -73,6 +78,8 @@ impl Default for SidecarOptions {
             precision: crate::reb::Precision::F32,
             poll_max: DEFAULT_POLL_MAX,
             arm_window: DEFAULT_ARM_WINDOW,
+            threads: 1,
+            worker_cpu: None,
         }
     }
 }
@@ -129,6 +136,10 @@ impl Sidecar {
             crate::reb::PatcherOptions {
                 max_rows: options.max_rows,
                 precision: options.precision,
+                threads: options.threads,
+                worker_cpu: options.worker_cpu,
+                // Poll as long as the server does after an arm: the request follows.
+                worker_spin: options.arm_window.max(options.poll_max),
                 ..crate::reb::PatcherOptions::default()
             },
         )
@@ -232,6 +243,7 @@ impl Sidecar {
             window.after_sleep(slept_at.elapsed(), woken && pending);
             if woken && !pending {
                 // A client armed us: its request follows within the arm window.
+                self.patcher.wake_workers();
                 self.poll_for_request(self.options.arm_window)?;
             }
         }
