@@ -113,18 +113,37 @@ def main():
         for r in rows:
             if r.get("scenario") == "ort-top1" and r.get("route") == 0:
                 pairs.append((f"Null route vs ort-top1 ({r['threads']} thread(s))", null, r))
-    for mine, name in [(expert, "f32 expert"), (bf16, "bf16 expert")]:
-        if not mine:
+    # Every failpatch expert row (each precision and thread count) against ONNX Runtime
+    # at the same thread count.
+    names = {"patch-expert": "f32 expert", "patch-expert-bf16": "bf16 expert"}
+    for mine in rows:
+        name = names.get(mine.get("scenario"))
+        if mine.get("engine") != "failpatch" or not name or mine.get("load"):
             continue
         for r in rows:
-            if r.get("scenario") in ("ort-top1", "ort-dense") and r.get("route") == mine.get("route"):
-                pairs.append((f"{name} (route {mine['route']}) vs {r['scenario']} f32 ({r['threads']} thread(s))", mine, r))
+            if (r.get("scenario") in ("ort-top1", "ort-dense") and r.get("route") == mine.get("route")
+                    and r.get("threads") == mine.get("threads")):
+                pairs.append((f"{name} (route {mine['route']}, {mine['threads']} thread(s)) vs {r['scenario']} f32", mine, r))
     for title, a, b in pairs:
         out.append(
             f"| {title} | {fmt_us(a['p50_us'])} / {fmt_us(a['p99_us'])} | {fmt_us(b['p50_us'])} / {fmt_us(b['p99_us'])} | "
             f"{ratio(b['p50_us'], a['p50_us'])} |"
         )
     out.append("")
+    # The bandwidth the expert rows reach: the expert's weights (gate, up, down) are the
+    # bytes every expert call must read (H x d activations stay in cache).
+    s0 = docs[0]["settings"]
+    d, de = s0.get("hidden_dim"), s0.get("expert_dim")
+    bw = [r for r in rows if r.get("engine") == "failpatch" and r.get("scenario") in names and not r.get("load")]
+    if d and de and bw:
+        out += ["Weight stream of the expert rows (bytes of gate + up + down per call / p50):", ""]
+        out.append("| row | weights per call | GB/s at p50 |")
+        out.append("|---|---|---|")
+        for r in bw:
+            size = 3 * d * de * (4 if r["scenario"] == "patch-expert" else 2)
+            out.append(f"| {names[r['scenario']]}, {r['threads']} thread(s) | {size / 1e6:.2f} MB | "
+                       f"{size / (r['p50_us'] * 1e-6) / 1e9:.1f} |")
+        out.append("")
     # The optional PyTorch bf16 peer (benches/torch_peer/torch_bf16_peer.py, written next
     # to the runs by benchmarks.sh when TORCH_PYTHON names a Python with torch).
     torch_json = os.path.join(os.path.dirname(os.path.abspath(runs[0])), "torch.json")
@@ -163,6 +182,21 @@ def main():
         if bf16 and ort1:
             checks.append(("bf16 patched step at or below ORT one-thread f32 time (p50)",
                            f"{fmt_us(bf16['p50_us'])} vs {fmt_us(ort1['p50_us'])}", bf16["p50_us"] <= ort1["p50_us"]))
+    # Issue 17: f32 >= 1.3x ORT at the same thread count; bf16 <= 200 us on one thread,
+    # <= 120 us on two.
+    for mine in rows:
+        if mine.get("engine") != "failpatch" or mine.get("load"):
+            continue
+        t = mine.get("threads")
+        if mine.get("scenario") == "patch-expert":
+            peer = find(rows, scenario="ort-top1", route=mine.get("route"), threads=t)
+            if peer:
+                checks.append((f"f32 expert step >= 1.3x faster than ORT, {t} thread(s) (p50)",
+                               f"{fmt_us(mine['p50_us'])} vs {fmt_us(peer['p50_us'])} ({ratio(peer['p50_us'], mine['p50_us'])})",
+                               1.3 * mine["p50_us"] <= peer["p50_us"]))
+        if mine.get("scenario") == "patch-expert-bf16" and t in (1, 2):
+            goal = 200 if t == 1 else 120
+            checks.append((f"bf16 expert step <= {goal} us p50, {t} thread(s)", fmt_us(mine["p50_us"]), mine["p50_us"] <= goal))
     for r in (null, expert, bf16):
         if r:
             checks.append((f"{r['scenario']}: p99.9 within 1.3x p50", f"{ratio(r['p999_us'], r['p50_us'])}", r["p999_us"] <= 1.3 * r["p50_us"]))

@@ -2,45 +2,60 @@
 //! desktop and server parts, Intel client cores): a panel's 16 columns are two ymm
 //! registers. `matmul` tiles are up to 6 rows x 1 panel (12 accumulators; per k step 2
 //! panel loads, 6 broadcasts, 12 FMAs: the BLIS/MLAS shape for 16 ymm registers);
-//! `swiglu` tiles are up to 3 rows x the gate and up panels (12 accumulators). Loop order
-//! as in the AVX-512 kernels: panel (pair) outer, row tiles inner, so the weights stream
-//! from memory once per call and the other row tiles re-read them from L2, with the next
-//! panel group prefetched into L2 while a group computes.
+//! `swiglu` runs the same tile over the gate panel, then the up panel.
+//!
+//! Blocking: a panel (group) is cut into k-blocks small enough to stay in L1 (16 KiB of
+//! weights) while every row tile runs over it, so the weights are read from memory once
+//! per call and from L2 never again (without the blocking every row tile re-read the
+//! whole panel from L2, which bounded the kernels by L2 bandwidth at half of ONNX
+//! Runtime's speed). Partial sums live in the output (`matmul`) or a stack buffer
+//! (`swiglu`, whose epilogue needs both sums). The first row tile of a block prefetches
+//! the next block into L2.
 #![cfg(target_arch = "x86_64")]
 
-use super::avx512::Prefetch;
 use super::{PackedGateUp, PackedMatrix, PANEL};
 use std::arch::x86_64::*;
 
 /// Rows per `matmul` tile (2 x 6 accumulators + 2 lanes + 1 broadcast <= 16 ymm).
 const MR: usize = 6;
-/// Rows per `swiglu` tile (4 x 3 accumulators + a broadcast; the lanes are FMA operands).
-const MR_SWIGLU: usize = 3;
+/// Rows per `swiglu` tile (gate, then up, each as a `matmul` tile).
+const MR_SWIGLU: usize = MR;
 /// ymm registers per panel.
 const HALVES: usize = PANEL / 8;
+/// k steps per block of `matmul` (256 lanes of 64 bytes = 16 KiB of weights).
+const KC: usize = 256;
+/// k steps per block of `swiglu` (gate and up: 2 x 128 lanes = 16 KiB).
+const KC_SWIGLU: usize = 128;
+/// Rows whose `swiglu` partial sums one stack buffer holds (8 KiB; a chunk of H = 50 is
+/// one pass over the weights).
+const SB: usize = 64;
 
-/// Accumulates `R` rows of `x` (row stride `ldx`) against `NP` panels over `k` steps:
-/// `acc[r][2j + h]` holds columns `8h..8h+8` of panel `j`.
+/// Adds `R` rows of `x` (row stride `ldx`) times `NP` panels over `kn` steps to `acc`:
+/// `acc[r][2j + h]` holds columns `8h..8h+8` of panel `j`. With `prefetch`, each step
+/// also hints the lane one block (`ahead` lanes) further into L2.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn accumulate<const R: usize, const NP: usize, const NV: usize>(
+    mut acc: [[__m256; NV]; R],
     x: *const f32,
     ldx: usize,
-    k: usize,
+    kn: usize,
     panels: [*const f32; NP],
-    pf: Prefetch,
+    prefetch: Option<usize>,
 ) -> [[__m256; NV]; R] {
     debug_assert_eq!(NV, NP * HALVES);
-    let mut acc = [[_mm256_setzero_ps(); NV]; R];
-    for kk in 0..k {
+    for kk in 0..kn {
         let mut lane = [_mm256_setzero_ps(); NV];
         for j in 0..NP {
             for h in 0..HALVES {
                 lane[j * HALVES + h] = _mm256_load_ps(panels[j].add(kk * PANEL + 8 * h));
             }
+            if let Some(ahead) = prefetch {
+                // A hint only: it never faults, so running past the panel is harmless.
+                let at = panels[j].wrapping_add((kk + ahead) * PANEL);
+                _mm_prefetch::<_MM_HINT_T1>(at.cast());
+            }
         }
-        // A hint only: it never faults, so running past the next group is harmless.
-        _mm_prefetch::<_MM_HINT_T1>(pf.base.wrapping_add(kk * pf.step));
         for (r, acc_r) in acc.iter_mut().enumerate() {
             let a = _mm256_broadcast_ss(&*x.add(r * ldx + kk));
             for v in 0..NV {
@@ -77,7 +92,23 @@ unsafe fn load_partial(src: *const f32, valid: usize) -> __m256 {
     }
 }
 
-/// One tile of `matmul`: rows `r0..r0+R`, panel `p`.
+/// Where a k-block sits and whether its tile prefetches the next one.
+#[derive(Clone, Copy)]
+struct Block {
+    /// First k step.
+    k0: usize,
+    /// Steps in the block.
+    kn: usize,
+    /// The first block of the panel (partial sums start at zero).
+    first: bool,
+    /// The last block (the epilogue runs).
+    last: bool,
+    /// Prefetch distance in lanes (the first row tile of a block only).
+    prefetch: Option<usize>,
+}
+
+/// One tile of `matmul` over one k-block: rows `r0..r0+R`, panel `p`; partial sums are
+/// kept in `out`, the bias added after the last block.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn matmul_tile<const R: usize>(
@@ -85,23 +116,31 @@ unsafe fn matmul_tile<const R: usize>(
     r0: usize,
     w: &PackedMatrix,
     p: usize,
+    block: Block,
     bias: Option<&[f32]>,
     out: &mut [f32],
-    pf: Prefetch,
 ) {
     let (k, n) = (w.in_dim, w.out_dim);
-    let panel = [w.panel(p).as_ptr().cast::<f32>()];
-    let acc = accumulate::<R, 1, HALVES>(x.as_ptr().add(r0 * k), k, k, panel, pf);
     let col = p * PANEL;
-    for h in 0..HALVES {
-        let c = col + 8 * h;
-        if c >= n {
-            break;
+    let halves = |h: usize| (col + 8 * h < n).then(|| (col + 8 * h, (n - col - 8 * h).min(8)));
+    let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
+    if !block.first {
+        for (r, acc_r) in acc.iter_mut().enumerate() {
+            for (h, a) in acc_r.iter_mut().enumerate() {
+                if let Some((c, valid)) = halves(h) {
+                    *a = load_partial(out.as_ptr().add((r0 + r) * n + c), valid);
+                }
+            }
         }
-        let valid = (n - c).min(8);
-        let b = match bias {
-            Some(b) => load_partial(b.as_ptr().add(c), valid),
-            None => _mm256_setzero_ps(),
+    }
+    let panel = [w.panel(p).as_ptr().cast::<f32>().add(block.k0 * PANEL)];
+    let x0 = x.as_ptr().add(r0 * k + block.k0);
+    let acc = accumulate::<R, 1, HALVES>(acc, x0, k, block.kn, panel, block.prefetch);
+    for h in 0..HALVES {
+        let Some((c, valid)) = halves(h) else { break };
+        let b = match (block.last, bias) {
+            (true, Some(b)) => load_partial(b.as_ptr().add(c), valid),
+            _ => _mm256_setzero_ps(),
         };
         for (r, acc_r) in acc.iter().enumerate() {
             let dst = out.as_mut_ptr().add((r0 + r) * n + c);
@@ -110,30 +149,66 @@ unsafe fn matmul_tile<const R: usize>(
     }
 }
 
-/// One tile of `swiglu`: rows `r0..r0+R`, gate and up panel `p`.
+/// One tile of `swiglu` over one k-block: rows `r0..r0+R` of `x` against gate panel `p`,
+/// then up panel `p` (one panel at a time keeps 12 accumulators and 2 lanes in the 16
+/// ymm registers); partial sums in `partial` (row `r0 - s0 + r`: gate then up), the
+/// epilogue after the last block.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
+#[allow(clippy::too_many_arguments)]
 unsafe fn swiglu_tile<const R: usize>(
     x: &[f32],
     r0: usize,
+    s0: usize,
     w: &PackedGateUp,
     p: usize,
+    block: Block,
+    partial: &mut [[f32; 2 * PANEL]; SB],
     out: &mut [f32],
-    pf: Prefetch,
 ) {
     let (k, n) = (w.in_dim(), w.hidden_dim());
     let (gate, up) = w.panels(p);
-    let panels = [gate.as_ptr().cast(), up.as_ptr().cast()];
-    let acc = accumulate::<R, 2, { 2 * HALVES }>(x.as_ptr().add(r0 * k), k, k, panels, pf);
-    for h in 0..HALVES {
-        let c = p * PANEL + 8 * h;
-        if c >= n {
-            break;
+    let x0 = x.as_ptr().add(r0 * k + block.k0);
+    let mut sums = [[[_mm256_setzero_ps(); HALVES]; R]; 2];
+    for (which, lanes) in [gate, up].into_iter().enumerate() {
+        let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
+        if !block.first {
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let row = partial[r0 - s0 + r].as_ptr().add(which * PANEL);
+                for (h, a) in acc_r.iter_mut().enumerate() {
+                    *a = _mm256_loadu_ps(row.add(8 * h));
+                }
+            }
         }
-        let valid = (n - c).min(8);
-        for (r, acc_r) in acc.iter().enumerate() {
-            let hidden = _mm256_mul_ps(silu(acc_r[h]), acc_r[HALVES + h]);
-            store_partial(out.as_mut_ptr().add((r0 + r) * n + c), hidden, valid);
+        let panel = [lanes.as_ptr().cast::<f32>().add(block.k0 * PANEL)];
+        let acc = accumulate::<R, 1, HALVES>(acc, x0, k, block.kn, panel, block.prefetch);
+        if block.last {
+            sums[which] = acc;
+        } else {
+            for (r, acc_r) in acc.iter().enumerate() {
+                let row = partial[r0 - s0 + r].as_mut_ptr().add(which * PANEL);
+                for (h, a) in acc_r.iter().enumerate() {
+                    _mm256_storeu_ps(row.add(8 * h), *a);
+                }
+            }
+        }
+    }
+    if !block.last {
+        return;
+    }
+    let [gate_sums, up_sums] = sums;
+    for (r, (g, u)) in gate_sums.iter().zip(&up_sums).enumerate() {
+        for (h, (&g, &u)) in g.iter().zip(u).enumerate() {
+            let c = p * PANEL + 8 * h;
+            if c >= n {
+                break;
+            }
+            let hidden = _mm256_mul_ps(silu(g), u);
+            store_partial(
+                out.as_mut_ptr().add((r0 + r) * n + c),
+                hidden,
+                (n - c).min(8),
+            );
         }
     }
 }
@@ -144,6 +219,18 @@ fn tile_rows(rows: usize, mr: usize, t: usize) -> (usize, usize) {
     let (base, extra) = (rows / tiles, rows % tiles);
     let r0 = t * base + t.min(extra);
     (r0, base + usize::from(t < extra))
+}
+
+/// The k-blocks of `k` steps, `kc` at a time.
+fn blocks(k: usize, kc: usize) -> impl Iterator<Item = Block> {
+    let count = k.div_ceil(kc).max(1);
+    (0..count).map(move |b| Block {
+        k0: b * kc,
+        kn: (k - b * kc).min(kc),
+        first: b == 0,
+        last: b + 1 == count,
+        prefetch: None,
+    })
 }
 
 /// `out = x W^T (+ bias)`; see [`super::Kernel::matmul`].
@@ -159,21 +246,23 @@ pub unsafe fn matmul(
     bias: Option<&[f32]>,
     out: &mut [f32],
 ) {
-    let (panels, k) = (w.panels(), w.in_dim);
     let tiles = rows.div_ceil(MR);
-    for p in 0..panels {
-        let next_ptr = (p + 1 < panels).then(|| w.panel(p + 1).as_ptr().cast::<f32>());
-        let here = w.panel(p).as_ptr().cast();
-        for t in 0..tiles {
-            let (r0, r) = tile_rows(rows, MR, t);
-            let pf = Prefetch::share(next_ptr, here, 1, k, t, tiles);
-            match r {
-                1 => matmul_tile::<1>(x, r0, w, p, bias, out, pf),
-                2 => matmul_tile::<2>(x, r0, w, p, bias, out, pf),
-                3 => matmul_tile::<3>(x, r0, w, p, bias, out, pf),
-                4 => matmul_tile::<4>(x, r0, w, p, bias, out, pf),
-                5 => matmul_tile::<5>(x, r0, w, p, bias, out, pf),
-                _ => matmul_tile::<MR>(x, r0, w, p, bias, out, pf),
+    for p in 0..w.panels() {
+        for block in blocks(w.in_dim, KC) {
+            for t in 0..tiles {
+                let (r0, r) = tile_rows(rows, MR, t);
+                let block = Block {
+                    prefetch: (t == 0).then_some(KC),
+                    ..block
+                };
+                match r {
+                    1 => matmul_tile::<1>(x, r0, w, p, block, bias, out),
+                    2 => matmul_tile::<2>(x, r0, w, p, block, bias, out),
+                    3 => matmul_tile::<3>(x, r0, w, p, block, bias, out),
+                    4 => matmul_tile::<4>(x, r0, w, p, block, bias, out),
+                    5 => matmul_tile::<5>(x, r0, w, p, block, bias, out),
+                    _ => matmul_tile::<MR>(x, r0, w, p, block, bias, out),
+                }
             }
         }
     }
@@ -185,20 +274,32 @@ pub unsafe fn matmul(
 /// As for [`matmul`], with `out` holding `rows * w.hidden_dim()`.
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn swiglu(x: &[f32], rows: usize, w: &PackedGateUp, out: &mut [f32]) {
-    let (panels, k) = (w.hidden_dim().div_ceil(PANEL), w.in_dim());
-    let tiles = rows.div_ceil(MR_SWIGLU);
+    let panels = w.hidden_dim().div_ceil(PANEL);
+    let mut partial = [[0.0f32; 2 * PANEL]; SB];
     for p in 0..panels {
-        // Gate and up panel `p + 1` are contiguous: one region of 2 panels.
-        let next_ptr = (p + 1 < panels).then(|| w.panels(p + 1).0.as_ptr().cast::<f32>());
-        let here = w.panels(p).0.as_ptr().cast();
-        for t in 0..tiles {
-            let (r0, r) = tile_rows(rows, MR_SWIGLU, t);
-            let pf = Prefetch::share(next_ptr, here, 2, k, t, tiles);
-            match r {
-                1 => swiglu_tile::<1>(x, r0, w, p, out, pf),
-                2 => swiglu_tile::<2>(x, r0, w, p, out, pf),
-                _ => swiglu_tile::<MR_SWIGLU>(x, r0, w, p, out, pf),
+        let mut s0 = 0;
+        while s0 < rows {
+            let sr = (rows - s0).min(SB);
+            let tiles = sr.div_ceil(MR_SWIGLU);
+            for block in blocks(w.in_dim(), KC_SWIGLU) {
+                for t in 0..tiles {
+                    let (r, n) = tile_rows(sr, MR_SWIGLU, t);
+                    let block = Block {
+                        prefetch: (t == 0 && s0 == 0).then_some(KC_SWIGLU),
+                        ..block
+                    };
+                    let r0 = s0 + r;
+                    match n {
+                        1 => swiglu_tile::<1>(x, r0, s0, w, p, block, &mut partial, out),
+                        2 => swiglu_tile::<2>(x, r0, s0, w, p, block, &mut partial, out),
+                        3 => swiglu_tile::<3>(x, r0, s0, w, p, block, &mut partial, out),
+                        4 => swiglu_tile::<4>(x, r0, s0, w, p, block, &mut partial, out),
+                        5 => swiglu_tile::<5>(x, r0, s0, w, p, block, &mut partial, out),
+                        _ => swiglu_tile::<MR_SWIGLU>(x, r0, s0, w, p, block, &mut partial, out),
+                    }
+                }
             }
+            s0 += sr;
         }
     }
 }

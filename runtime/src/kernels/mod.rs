@@ -304,6 +304,7 @@ mod tests {
             (10, 32, 64),
             (13, 47, 33),
             (50, 80, 96),
+            (7, 33, 600), // 3 k-blocks of the AVX2 kernel, the last ragged
         ] {
             let x: Vec<f32> = (0..rows * in_dim).map(|_| lcg(&mut seed)).collect();
             let w: Vec<f32> = (0..out_dim * in_dim).map(|_| lcg(&mut seed)).collect();
@@ -327,7 +328,16 @@ mod tests {
     #[test]
     fn swiglu_matches_scalar_definition() {
         let mut seed = 11;
-        for &(rows, hidden, in_dim) in &[(1, 3, 4), (10, 16, 16), (12, 40, 24), (50, 70, 64)] {
+        // The last two: k-blocks of the AVX2 kernel (3, the last ragged) and more rows
+        // than its partial-sum buffer holds (64).
+        for &(rows, hidden, in_dim) in &[
+            (1, 3, 4),
+            (10, 16, 16),
+            (12, 40, 24),
+            (50, 70, 64),
+            (9, 40, 300),
+            (70, 24, 140),
+        ] {
             let x: Vec<f32> = (0..rows * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
             let g: Vec<f32> = (0..hidden * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
             let u: Vec<f32> = (0..hidden * in_dim).map(|_| lcg(&mut seed)).collect();
@@ -338,14 +348,24 @@ mod tests {
                 naive(&x, rows, &g, hidden, in_dim),
                 naive(&x, rows, &u, hidden, in_dim),
             );
+            // f32 sums of `in_dim` terms are off by up to a few ulps of the sum of their
+            // magnitudes, which the long rows make larger than the result itself.
+            let abs = |v: &[f32]| v.iter().map(|a| a.abs()).collect::<Vec<f32>>();
+            let (ga, ua) = (
+                naive(&abs(&x), rows, &abs(&g), hidden, in_dim),
+                naive(&abs(&x), rows, &abs(&u), hidden, in_dim),
+            );
             for kernel in kernels() {
                 let mut out = vec![f32::NAN; rows * hidden];
                 kernel.swiglu(&x, rows, &packed, &mut out);
                 for i in 0..rows * hidden {
-                    let want = gw[i] / (1.0 + (-gw[i]).exp()) * uw[i];
+                    let silu = gw[i] / (1.0 + (-gw[i]).exp());
+                    let want = silu * uw[i];
+                    let sums = 1.1 * ga[i] * uw[i].abs() + ua[i] * silu.abs();
+                    let tol = 1e-5 * (1.0 + want.abs()) + 4.0 * f32::EPSILON as f64 * sums;
                     let got = out[i] as f64;
                     assert!(
-                        (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        (got - want).abs() <= tol,
                         "{kernel:?} at {i}: {got} vs {want}"
                     );
                 }
