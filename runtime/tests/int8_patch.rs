@@ -213,3 +213,15 @@ fn int8_kernels_match_the_portable_int8_fallback() {
         }
     }
 }
+
+#[test]
+fn int8_runs_on_one_thread() {
+    let reb = Arc::new(paper_reb());
+    let options = PatcherOptions {
+        precision: Precision::Int8,
+        threads: 2,
+        ..PatcherOptions::default()
+    };
+    let err = Patcher::with_options(reb, options).unwrap_err();
+    assert_eq!(err, failpatch::reb::PatcherError::Int8Threads(2));
+}

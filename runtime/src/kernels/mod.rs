@@ -6,8 +6,8 @@
 //! computes `Y = X W^T` for a block of rows of `X` (`[rows, in]`, row-major).
 //!
 //! The kernel is chosen once ([`Kernel::detect`]), never per call: AVX-512F where the
-//! CPU has it, otherwise a portable kernel (compiled for AVX2+FMA when available, else
-//! the baseline target). No kernel allocates.
+//! CPU has it, else AVX2+FMA micro-kernels, otherwise portable loops for the baseline
+//! target. No kernel allocates.
 //!
 //! The opt-in bf16 path ([`Bf16Kernel`], [`PackedBf16Matrix`], [`PackedBf16GateUp`])
 //! keeps bf16 copies of the weights in a k-pair layout that is both the AVX512-BF16
@@ -19,6 +19,7 @@
 
 mod amx_bf16;
 mod amx_int8;
+mod avx2;
 mod avx2_int8;
 mod avx512;
 mod avx512_bf16;
@@ -173,7 +174,8 @@ impl PackedGateUp {
 pub enum Kernel {
     /// AVX-512F micro-kernels (10 rows x 32 columns per tile), FMA with broadcast loads.
     Avx512,
-    /// The portable loops compiled for AVX2+FMA.
+    /// AVX2+FMA micro-kernels (6 rows x 16 columns per tile; 3 rows x gate and up for
+    /// SwiGLU).
     Avx2,
     /// Portable Rust loops the compiler vectorises for the baseline target.
     Portable,
@@ -240,7 +242,7 @@ impl Kernel {
             Kernel::Avx512 => unsafe { avx512::matmul(x, rows, w, bias, out) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for AVX2 and FMA.
-            Kernel::Avx2 => unsafe { portable::matmul_avx2(x, rows, w, bias, out) },
+            Kernel::Avx2 => unsafe { avx2::matmul(x, rows, w, bias, out) },
             _ => portable::matmul(x, rows, w, bias, out),
         }
     }
@@ -259,7 +261,7 @@ impl Kernel {
             Kernel::Avx512 => unsafe { avx512::swiglu(x, rows, w, out) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as in `matmul`.
-            Kernel::Avx2 => unsafe { portable::swiglu_avx2(x, rows, w, out) },
+            Kernel::Avx2 => unsafe { avx2::swiglu(x, rows, w, out) },
             _ => portable::swiglu(x, rows, w, out),
         }
     }
@@ -312,6 +314,7 @@ mod tests {
             (10, 32, 64),
             (13, 47, 33),
             (50, 80, 96),
+            (7, 33, 600), // 3 k-blocks of the AVX2 kernel, the last ragged
         ] {
             let x: Vec<f32> = (0..rows * in_dim).map(|_| lcg(&mut seed)).collect();
             let w: Vec<f32> = (0..out_dim * in_dim).map(|_| lcg(&mut seed)).collect();
@@ -335,7 +338,16 @@ mod tests {
     #[test]
     fn swiglu_matches_scalar_definition() {
         let mut seed = 11;
-        for &(rows, hidden, in_dim) in &[(1, 3, 4), (10, 16, 16), (12, 40, 24), (50, 70, 64)] {
+        // The last two: k-blocks of the AVX2 kernel (3, the last ragged) and more rows
+        // than its partial-sum buffer holds (64).
+        for &(rows, hidden, in_dim) in &[
+            (1, 3, 4),
+            (10, 16, 16),
+            (12, 40, 24),
+            (50, 70, 64),
+            (9, 40, 300),
+            (70, 24, 140),
+        ] {
             let x: Vec<f32> = (0..rows * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
             let g: Vec<f32> = (0..hidden * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
             let u: Vec<f32> = (0..hidden * in_dim).map(|_| lcg(&mut seed)).collect();
@@ -346,14 +358,24 @@ mod tests {
                 naive(&x, rows, &g, hidden, in_dim),
                 naive(&x, rows, &u, hidden, in_dim),
             );
+            // f32 sums of `in_dim` terms are off by up to a few ulps of the sum of their
+            // magnitudes, which the long rows make larger than the result itself.
+            let abs = |v: &[f32]| v.iter().map(|a| a.abs()).collect::<Vec<f32>>();
+            let (ga, ua) = (
+                naive(&abs(&x), rows, &abs(&g), hidden, in_dim),
+                naive(&abs(&x), rows, &abs(&u), hidden, in_dim),
+            );
             for kernel in kernels() {
                 let mut out = vec![f32::NAN; rows * hidden];
                 kernel.swiglu(&x, rows, &packed, &mut out);
                 for i in 0..rows * hidden {
-                    let want = gw[i] / (1.0 + (-gw[i]).exp()) * uw[i];
+                    let silu = gw[i] / (1.0 + (-gw[i]).exp());
+                    let want = silu * uw[i];
+                    let sums = 1.1 * ga[i] * uw[i].abs() + ua[i] * silu.abs();
+                    let tol = 1e-5 * (1.0 + want.abs()) + 4.0 * f32::EPSILON as f64 * sums;
                     let got = out[i] as f64;
                     assert!(
-                        (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        (got - want).abs() <= tol,
                         "{kernel:?} at {i}: {got} vs {want}"
                     );
                 }

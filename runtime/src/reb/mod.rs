@@ -10,6 +10,8 @@ mod int8_expert;
 mod load;
 pub mod onnx_export;
 mod patcher;
+mod pool;
+mod split;
 
 pub use init::{encode, reb_bytes, InitError, InitOptions, NamedTensor, Rng, WeightDtype};
 pub use load::{decode_weights, LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
@@ -18,11 +20,13 @@ pub use patcher::{
     ParsePrecisionError, PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Precision,
     RouteMode, MAX_ROUTES,
 };
+pub use pool::{PoolError, MAX_THREADS};
 
 use crate::kernels::{
     Bf16Kernel, Int8Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedMatrix,
 };
-use std::sync::OnceLock;
+use split::SplitExperts;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// The dimensions of a REB, derived from its tensor shapes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -119,6 +123,8 @@ pub struct Reb {
     int8_kernel: Int8Kernel,
     /// int8 copies of the experts, quantized when the first int8 patcher is created.
     int8_experts: OnceLock<Vec<int8_expert::Int8Expert>>,
+    /// The experts split for multi-thread patchers, one entry per thread count asked for.
+    split_experts: Mutex<Vec<Arc<SplitExperts>>>,
 }
 
 impl Reb {
@@ -179,6 +185,21 @@ impl Reb {
                 })
                 .collect()
         })
+    }
+
+    /// The experts split into `parts` column shards for a `parts`-thread patcher (built on
+    /// first use for that count, then shared; see [`split`]).
+    pub(crate) fn split_experts(&self, parts: usize) -> Arc<SplitExperts> {
+        let mut cache = self
+            .split_experts
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(found) = cache.iter().find(|s| s.parts() == parts) {
+            return Arc::clone(found);
+        }
+        let split = Arc::new(SplitExperts::new(parts, self.dims.expert_dim));
+        cache.push(Arc::clone(&split));
+        split
     }
 
     /// The dtype the expert weights are stored in (that of the file's largest tensor;
