@@ -248,7 +248,7 @@ pub enum Int8Kernel {
     /// AMX-INT8 tiles (`tdpbssd`, up to 64 rows x 16 columns per block) with an AVX-512
     /// epilogue and quantization; Linux only.
     Amx,
-    /// AVX2 (`vpmaddwd` on sign-extended operands, up to 3 rows x 16 columns per tile)
+    /// AVX2 (`vpmaddwd` on sign-extended operands, up to 2 rows x 16 columns per tile)
     /// with the portable epilogue.
     Avx2,
     /// Portable loops: the same integer sums and f32 epilogue.
