@@ -414,6 +414,30 @@ mod tests {
     }
 
     #[test]
+    fn every_precision_maps_and_others_are_refused() {
+        for (c, want) in [
+            (FP_PRECISION_F32, Precision::F32),
+            (FP_PRECISION_BF16, Precision::Bf16),
+            (FP_PRECISION_INT8, Precision::Int8),
+        ] {
+            let o = fp_patcher_options {
+                precision: c,
+                ..fp_patcher_options_default()
+            };
+            // SAFETY: `o` is a valid options struct of the declared size.
+            let got = unsafe { patcher_options(&o) }.map(|o| o.precision);
+            assert_eq!(got, Ok(want));
+        }
+        let o = fp_patcher_options {
+            precision: 7,
+            ..fp_patcher_options_default()
+        };
+        // SAFETY: as above.
+        let got = unsafe { patcher_options(&o) }.map(|o| o.precision);
+        assert_eq!(got, Err(fp_status::FP_STATUS_INVALID_ARGUMENT));
+    }
+
+    #[test]
     fn a_panic_becomes_a_status() {
         let status = boundary(|| -> fp_status { panic!("test") });
         assert_eq!(status, fp_status::FP_STATUS_PANIC);
