@@ -117,7 +117,7 @@ fn zero_down_reb_patch_returns_the_input_states() {
 }
 
 #[test]
-fn patch_precision_bf16_is_close_to_f32_and_unknown_precisions_are_refused() {
+fn patch_precisions_bf16_and_int8_are_close_to_f32_and_unknown_precisions_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let reb = dir.path().join("r");
     let hidden = dir.path().join("h");
@@ -192,6 +192,16 @@ fn patch_precision_bf16_is_close_to_f32_and_unknown_precisions_are_refused() {
         rel(&dz32, &dz16)
     );
     assert!(rel(&v32, &v16) < 1e-2, "v bf16 vs f32: {}", rel(&v32, &v16));
+    // int8 (per-channel weights, per-row activations): a few % of dZ.
+    let (p8, z8, v8) = run("int8", &z);
+    assert_eq!(p32, p8, "the router is f32 in every precision");
+    let dz8 = dz(&z8);
+    assert!(
+        rel(&dz32, &dz8) < 5e-2,
+        "dZ int8 vs f32: {}",
+        rel(&dz32, &dz8)
+    );
+    assert!(rel(&v32, &v8) < 1e-2, "v int8 vs f32: {}", rel(&v32, &v8));
     let o = failpatch(&[
         "patch",
         "--reb",

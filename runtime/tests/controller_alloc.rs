@@ -103,7 +103,7 @@ fn the_chunk_path_allocates_nothing_after_its_first_chunk() {
                 .for_each(|(i, x)| *x = (i % 7) as f32 * 0.1);
         }
     }
-    for precision in [Precision::F32, Precision::Bf16] {
+    for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
         let options = PatcherOptions {
             precision,
             ..PatcherOptions::default()
