@@ -420,6 +420,18 @@ static void test_patcher_options(fp_reb *reb, const outputs *expected) {
         expected->info.route);
   CHECK(den > 0 && sqrt(num / den) < 1e-2, "bf16 dZ is %g (relative) off f32's", sqrt(num / den));
 
+  /* int8: the same route, and dZ within 5e-2 of f32's (relative). */
+  opt.precision = FP_PRECISION_INT8;
+  patch_with(reb, &opt, hidden, &o);
+  num = 0;
+  for (int i = 0; i < ROWS * D; i++) {
+    const double dz32 = expected->hidden[i] - hidden[i], dz8 = o.hidden[i] - hidden[i];
+    num += (dz8 - dz32) * (dz8 - dz32);
+  }
+  CHECK(o.info.route == expected->info.route, "int8 route %u, f32 route %u", o.info.route,
+        expected->info.route);
+  CHECK(sqrt(num / den) < 5e-2, "int8 dZ is %g (relative) off f32's", sqrt(num / den));
+
   /* Forced routes: Null leaves Z as it is; an expert is taken whatever the router says. */
   opt = fp_patcher_options_default();
   opt.max_rows = ROWS;
