@@ -213,6 +213,12 @@ void test_options() {
         "PatcherOptions setters");
   set.route_null();
   CHECK(set.raw().route_mode == FP_ROUTE_NULL && set.raw().expert == 0, "route_null");
+  CHECK(po.raw().threads == 1 && po.raw().worker_cpu == -1 && po.raw().worker_spin_us == 200,
+        "thread defaults");
+  set.threads(2, 3).worker_fifo_priority(5).worker_spin_us(7);
+  CHECK(set.raw().threads == 2 && set.raw().worker_cpu == 3 &&
+            set.raw().worker_fifo_priority == 5 && set.raw().worker_spin_us == 7,
+        "thread setters");
 
   const fp_controller_options cc = fp_controller_options_default();
   fp::ControllerOptions co;
@@ -396,7 +402,11 @@ void test_reb_and_patch(const std::string &reb_path, const std::string &workdir)
       fp::Patcher::create(fp::nothrow, reb, fp::PatcherOptions().route_expert(K + 1), refused),
       FP_STATUS_INVALID_ARGUMENT);
   CHECK_CODE(fp::Patcher::create(fp::nothrow, fp::Reb(), refused), FP_STATUS_NULL_POINTER);
+  // d_e = 24 is one shard of 32 columns: two threads cannot split it.
+  CHECK_CODE(fp::Patcher::create(fp::nothrow, reb, fp::PatcherOptions().threads(2), refused),
+             FP_STATUS_INVALID_ARGUMENT);
   CHECK(!refused, "a failed create filled the Patcher");
+  CHECK_CODE(patcher.wake_workers(fp::nothrow), FP_STATUS_OK);
 
   // Moves: the moved-from handle is empty (its destructor frees nothing: the sanitizers
   // and valgrind would see a double free); move-assignment frees the old handle.
