@@ -315,6 +315,12 @@ impl Patcher {
                 (rows, 0)
             }
             Precision::Bf16 => {
+                if reb.bf16_kernel() == crate::kernels::Bf16Kernel::Portable {
+                    tracing::warn!(
+                        "bf16 precision on a CPU without AMX-BF16 or AVX512-BF16 runs the \
+                         portable bf16 kernel, several times slower than f32 here"
+                    );
+                }
                 match &split {
                     Some(s) => drop(s.bf16(&reb.experts)),
                     None => drop(reb.bf16_experts()),
