@@ -113,8 +113,9 @@ enum Scenario {
     /// One chunk of the test policy (prefix, 10 steps, 10 patches) per backend.
     PolicyChunk,
     /// One patch round trip to `failpatch sidecar` in a child process over iceoryx2
-    /// shared memory, then the same bytes over a Unix domain socket: round trip, the
-    /// server's compute, and transport (round trip - compute).
+    /// shared memory (Z written into the loaned request, untimed), then the same bytes
+    /// over a Unix domain socket: round trip, the server's compute, and transport (round
+    /// trip - compute).
     ShmRoundtrip,
     /// The replanning controller on the test policy, ticked at 50 Hz for --ticks ticks
     /// (200 s at the default 10000; not part of `all`): tick latency, worst tick, loop
@@ -1162,8 +1163,10 @@ struct Exchange {
 }
 
 /// `failpatch sidecar` and the Unix-socket server as child processes, each sent the same
-/// requests (`inputs`, cycled; copied untimed into one staging buffer, as the policy
-/// has just written Z) in alternating blocks of 100, so load changes hit both alike.
+/// requests (`inputs`, cycled; written untimed where each transport reads them, as the
+/// policy has just written Z: into the loaned shared-memory request, `ShmClient::loan`,
+/// or into the buffer the socket sends) in alternating blocks of 100, so load changes
+/// hit both alike. The deadline runs use `ShmClient::patch` (a copy into the loan).
 fn bench_shm_roundtrip(
     bytes: &[u8],
     reb: &Arc<Reb>,
@@ -1268,7 +1271,7 @@ fn bench_shm_roundtrip(
                         timeouts: &mut usize,
                         gap: Option<(Duration, bool)>|
      -> Result<Option<Exchange>, String> {
-        staging.copy_from_slice(inputs[i % inputs.len()]);
+        let z = inputs[i % inputs.len()];
         if let Some((gap, arm)) = gap {
             std::thread::sleep(gap.saturating_sub(ARM_LEAD));
             if arm {
@@ -1279,9 +1282,21 @@ fn bench_shm_roundtrip(
                 std::hint::spin_loop();
             }
         }
+        // Z is written where each transport takes it from, untimed (a real caller's copy
+        // out of the GPU lands there): into the loaned request (zero-copy), or into the
+        // buffer the socket then copies into the kernel.
+        if transport == 0 {
+            let loan = shm.loan(rows).map_err(|e| format!("loan: {e}"))?;
+            for (slot, &v) in loan.iter_mut().zip(z) {
+                slot.write(v);
+            }
+        } else {
+            staging.copy_from_slice(z);
+        }
         let start = Instant::now();
         let (route, compute) = if transport == 0 {
-            match shm.patch(&staging, rows, CALL_DEADLINE, &mut action[0], None) {
+            // SAFETY: every value of the loan was written just above.
+            match unsafe { shm.send_loaned(CALL_DEADLINE, &mut action[0], None) } {
                 Ok(p) => (p.route, Duration::from_nanos(p.compute_ns.into())),
                 Err(ShmError::Timeout(_)) => {
                     *timeouts += 1;
