@@ -11,7 +11,7 @@ to the Null route and one it sends to an expert (searched among random draws), b
 servers child processes of this one on the same REB.
 
 What is timed, per call (time.perf_counter_ns around the call):
-  * shm: `FailPatchClient.patch(z, 1 s)`: Z copied into the loaned request, notify, wait
+  * shm: `FailPatchClient.loan()` filled with Z untimed, then `send_loaned(1 s)`: notify, wait
     (the client's poll-then-sleep), v copied out of the response.
   * uds-block / uds-poll: a connected SOCK_STREAM socket; the 40-byte PatchRequest header
     and Z sent with one sendmsg (scatter-gather from the numpy array: no copy on our side),
@@ -201,13 +201,17 @@ def main():
                 if arm:
                     client.arm()
                 spin_until(time.perf_counter() + min(ARM_LEAD_S, gap))
-            t0 = time.perf_counter_ns()
             if transport == "shm":
-                res = client.patch(z, CALL_DEADLINE_S)
+                # Z written into the loaned request untimed, as the hook's GPU copy_ lands
+                # there (the socket's payload is sent from the caller's array as is).
+                client.loan(z.shape[0])[:] = z
+                t0 = time.perf_counter_ns()
+                res = client.send_loaned(CALL_DEADLINE_S)
                 dt = time.perf_counter_ns() - t0
                 if res is None:
                     return None
                 return dt / 1e3, client.last_response.compute_ns / 1e3
+            t0 = time.perf_counter_ns()
             comp, _ = uds.patch(z, poll=transport == "uds-poll")
             return (time.perf_counter_ns() - t0) / 1e3, comp / 1e3
 
