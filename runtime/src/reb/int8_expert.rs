@@ -50,6 +50,18 @@ impl Reb {
     }
 }
 
+/// Quantizes the REB's int8 experts (once per REB) when an int8 patcher is created, so
+/// `patch` never does; warns when only the portable int8 kernel runs here.
+pub(crate) fn prepare(reb: &Reb) {
+    if reb.int8_kernel == Int8Kernel::Portable {
+        tracing::warn!(
+            "int8 precision on a CPU without AMX-INT8 or AVX2 runs the portable int8 \
+             kernel, many times slower than f32 here"
+        );
+    }
+    reb.int8_experts();
+}
+
 /// The scratch of an int8 patcher, allocated when it is created (empty otherwise).
 #[derive(Default)]
 pub(crate) struct Int8Scratch {

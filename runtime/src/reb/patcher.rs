@@ -337,6 +337,12 @@ impl Patcher {
                 (rows, 0)
             }
             Precision::Bf16 => {
+                if reb.bf16_kernel() == crate::kernels::Bf16Kernel::Portable {
+                    tracing::warn!(
+                        "bf16 precision on a CPU without AMX-BF16 or AVX512-BF16 runs the \
+                         portable bf16 kernel, several times slower than f32 here"
+                    );
+                }
                 match &split {
                     Some(s) => drop(s.bf16(&reb.experts)),
                     None => drop(reb.bf16_experts()),
@@ -344,8 +350,7 @@ impl Patcher {
                 (0, bf16_scratch_rows(rows))
             }
             Precision::Int8 => {
-                // Quantize the int8 experts now (once per REB), never in `patch`.
-                reb.int8_experts();
+                int8_expert::prepare(&reb);
                 (0, 0)
             }
         };
