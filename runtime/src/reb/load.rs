@@ -209,6 +209,8 @@ impl Reb {
             bf16_kernel: Bf16Kernel::detect(),
             bf16_experts: std::sync::OnceLock::new(),
             split_experts: Default::default(),
+            int8_kernel: crate::kernels::Int8Kernel::detect(),
+            int8_experts: std::sync::OnceLock::new(),
         })
     }
 }

@@ -6,6 +6,7 @@
 //! with residual scale `s`, then the frozen projection `W_v`.
 
 mod init;
+mod int8_expert;
 mod load;
 pub mod onnx_export;
 mod patcher;
@@ -22,7 +23,7 @@ pub use patcher::{
 pub use pool::{PoolError, MAX_THREADS};
 
 use crate::kernels::{
-    Bf16Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedMatrix,
+    Bf16Kernel, Int8Kernel, Kernel, PackedBf16GateUp, PackedBf16Matrix, PackedGateUp, PackedMatrix,
 };
 use split::SplitExperts;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -118,6 +119,10 @@ pub struct Reb {
     bf16_kernel: Bf16Kernel,
     /// bf16 copies of the experts, packed when the first bf16 patcher is created.
     bf16_experts: OnceLock<Vec<Bf16Expert>>,
+    /// The kernel of the int8 path, chosen at load like `kernel`.
+    int8_kernel: Int8Kernel,
+    /// int8 copies of the experts, quantized when the first int8 patcher is created.
+    int8_experts: OnceLock<Vec<int8_expert::Int8Expert>>,
     /// The experts split for multi-thread patchers, one entry per thread count asked for.
     split_experts: Mutex<Vec<Arc<SplitExperts>>>,
 }
@@ -224,6 +229,7 @@ impl std::fmt::Debug for Reb {
             .field("config", &self.config)
             .field("kernel", &self.kernel)
             .field("bf16_kernel", &self.bf16_kernel)
+            .field("int8_kernel", &self.int8_kernel)
             .finish_non_exhaustive()
     }
 }

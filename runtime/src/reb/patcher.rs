@@ -10,6 +10,7 @@
 //! caller sums the partial `dZ`s. The only syscalls are a futex wake per parked worker
 //! and, while waiting, `sched_yield`.
 
+use super::int8_expert::{self, Int8Scratch};
 use super::pool::{PoolError, PoolOptions, WorkerPool};
 use super::split::{max_parts, SplitExperts};
 use super::{Bf16Expert, Expert, Reb};
@@ -47,21 +48,32 @@ pub enum Precision {
     /// 3e-4); without AVX512-BF16 a portable kernel computes the same rounded products
     /// in f32 (bit-identical to the AVX512-BF16 kernel; AMX differs by ~1e-6).
     Bf16,
+    /// int8 weights (symmetric, one scale per output channel, quantized when the
+    /// patcher is created) and int8 activations (`Z` and the SwiGLU layer, one scale
+    /// per row, per call), summed exactly in i32 (AMX-INT8 tiles, else AVX2, else
+    /// portable, all bit-identical): half the weight bytes of bf16. Relative
+    /// (Frobenius) error against f32 on the random paper-shaped REB: `dZ` 2.6e-2 (most
+    /// of it from quantizing the SwiGLU layer), `Z'` and `v` 1.6e-3; on a trained
+    /// synthetic REB `dZ` 9e-3 (runtime/tests/int8_patch.rs,
+    /// trainer/tests/int8_synthetic.rs).
+    Int8,
 }
 
 impl Precision {
-    /// The name used on the command line and in benchmark tables (`f32`, `bf16`).
+    /// The name used on the command line and in benchmark tables (`f32`, `bf16`,
+    /// `int8`).
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         }
     }
 }
 
-/// A [`Precision`] name that is neither `f32` nor `bf16`.
+/// A [`Precision`] name that is not `f32`, `bf16` or `int8`.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("unknown precision {0:?}: expected f32 or bf16")]
+#[error("unknown precision {0:?}: expected f32, bf16 or int8")]
 pub struct ParsePrecisionError(pub String);
 
 impl std::str::FromStr for Precision {
@@ -71,6 +83,7 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
+            "int8" => Ok(Precision::Int8),
             other => Err(ParsePrecisionError(other.to_string())),
         }
     }
@@ -147,6 +160,10 @@ pub enum PatcherError {
     /// The worker threads could not be started or placed.
     #[error(transparent)]
     Pool(#[from] PoolError),
+    /// `Precision::Int8` with more than one thread (its SwiGLU layer is quantized per
+    /// whole row, which the column split would cut).
+    #[error("precision int8 runs on one thread, got threads = {0}")]
+    Int8Threads(usize),
 }
 
 /// Why one patch call was rejected. Outputs are untouched whenever this is returned.
@@ -242,6 +259,8 @@ pub struct Patcher {
     split: Option<Arc<SplitExperts>>,
     /// The workers (none with one thread).
     pool: WorkerPool,
+    /// The int8 path's scratch (int8 precision only).
+    int8: Int8Scratch,
     /// `Z'` when the caller does not ask for it (`max_rows * d`).
     patched: Vec<f32>,
 }
@@ -292,6 +311,9 @@ impl Patcher {
         if threads == 0 || threads > super::MAX_THREADS {
             return Err(PoolError::Threads(threads).into());
         }
+        if options.precision == Precision::Int8 && threads > 1 {
+            return Err(PatcherError::Int8Threads(threads));
+        }
         let max = max_parts(dims.expert_dim);
         if threads > max {
             return Err(PatcherError::ThreadsExceedSplit {
@@ -327,6 +349,14 @@ impl Patcher {
                 }
                 (0, bf16_scratch_rows(rows))
             }
+            Precision::Int8 => {
+                int8_expert::prepare(&reb);
+                (0, 0)
+            }
+        };
+        let int8 = match options.precision {
+            Precision::Int8 => Int8Scratch::new(dims, rows),
+            _ => Int8Scratch::default(),
         };
         let parts = widths
             .iter()
@@ -350,6 +380,7 @@ impl Patcher {
             split,
             pool,
             patched: vec![0.0; rows * d],
+            int8,
             reb,
             options,
         })
@@ -427,20 +458,26 @@ impl Patcher {
             }
             let hidden_bf16 = &self.hidden_bf16[..];
             let split = self.split.as_deref();
-            self.pool
-                .run(&mut self.parts, &|part, scratch: &mut PartScratch| {
-                    expert_part(
-                        reb,
-                        split,
-                        precision,
-                        index,
-                        part,
-                        hidden,
-                        hidden_bf16,
-                        rows,
-                        scratch,
-                    )
-                });
+            if precision == Precision::Int8 {
+                // One thread (checked at creation): the whole dZ into part 0.
+                let delta = &mut self.parts[0].delta;
+                int8_expert::delta(reb, index, hidden, rows, &mut self.int8, delta);
+            } else {
+                self.pool
+                    .run(&mut self.parts, &|part, scratch: &mut PartScratch| {
+                        expert_part(
+                            reb,
+                            split,
+                            precision,
+                            index,
+                            part,
+                            hidden,
+                            hidden_bf16,
+                            rows,
+                            scratch,
+                        )
+                    });
+            }
             // dZ = the sum of the parts' partial dZ.
             let (delta, others) = self.parts.split_first_mut().expect("one part at least");
             let delta = &mut delta.delta[..rows * d];
@@ -575,6 +612,7 @@ fn expert_part(
             kernel.swiglu(hidden_bf16, rows, &expert.gate_up, hidden_layer);
             kernel.matmul(hidden_layer, rows, &expert.down, None, &mut scratch.delta);
         }
+        Precision::Int8 => unreachable!("int8 patchers run int8_expert::delta, on one thread"),
     }
 }
 
