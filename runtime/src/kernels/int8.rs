@@ -246,7 +246,8 @@ impl PackedInt8GateUp {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Int8Kernel {
     /// AMX-INT8 tiles (`tdpbssd`, up to 64 rows x 16 columns per block) with an AVX-512
-    /// epilogue and quantization; Linux only.
+    /// epilogue and quantization; Linux only. Not yet run on an AMX host: opt-in (see
+    /// [`Int8Kernel::detect`]).
     Amx,
     /// AVX2 (`vpmaddwd` on sign-extended operands, up to 2 rows x 16 columns per tile)
     /// with the portable epilogue.
@@ -256,14 +257,19 @@ pub enum Int8Kernel {
 }
 
 impl Int8Kernel {
-    /// The fastest int8 kernel this CPU supports; `FAILPATCH_KERNEL=portable` forces the
-    /// portable one (read once, at load).
+    /// The fastest int8 kernel this CPU supports, except AMX-INT8: that kernel was written
+    /// on a machine without AMX and has not run yet, so it is taken only with
+    /// `FAILPATCH_INT8_AMX=1` (or `Reb::set_int8_kernel`; the tests run it wherever the CPU
+    /// has it) until it has passed them on an AMX host. `FAILPATCH_KERNEL=portable` forces
+    /// the portable one (read once, at load).
     pub fn detect() -> Self {
         if std::env::var("FAILPATCH_KERNEL").is_ok_and(|v| v == "portable") {
             return Int8Kernel::Portable;
         }
+        let amx = std::env::var("FAILPATCH_INT8_AMX").is_ok_and(|v| v == "1");
         [Int8Kernel::Amx, Int8Kernel::Avx2]
             .into_iter()
+            .filter(|&k| k != Int8Kernel::Amx || amx)
             .find(|k| k.is_supported())
             .unwrap_or(Int8Kernel::Portable)
     }
