@@ -115,7 +115,8 @@ def main():
                 pairs.append((f"Null route vs ort-top1 ({r['threads']} thread(s))", null, r))
     # Every failpatch expert row (each precision and thread count) against ONNX Runtime
     # at the same thread count.
-    names = {"patch-expert": "f32 expert", "patch-expert-bf16": "bf16 expert"}
+    names = {"patch-expert": "f32 expert", "patch-expert-bf16": "bf16 expert",
+             "patch-expert-int8": "int8 expert"}
     for mine in rows:
         name = names.get(mine.get("scenario"))
         if mine.get("engine") != "failpatch" or not name or mine.get("load"):
@@ -140,7 +141,7 @@ def main():
         out.append("| row | weights per call | GB/s at p50 |")
         out.append("|---|---|---|")
         for r in bw:
-            size = 3 * d * de * (4 if r["scenario"] == "patch-expert" else 2)
+            size = 3 * d * de * {"patch-expert": 4, "patch-expert-bf16": 2}.get(r["scenario"], 1)
             out.append(f"| {names[r['scenario']]}, {r['threads']} thread(s) | {size / 1e6:.2f} MB | "
                        f"{size / (r['p50_us'] * 1e-6) / 1e9:.1f} |")
         out.append("")
