@@ -27,6 +27,7 @@
 //! (`ldtilecfg`, per thread state) and releases the tiles when it returns.
 #![cfg(all(target_arch = "x86_64", target_os = "linux"))]
 
+use super::amx::{TileConfig, AMX_BF16, AMX_TILE};
 use super::avx512::{column_mask, silu};
 use super::bf16::{bf16_row_stride, PackedBf16GateUp, PackedBf16Matrix, PairLane};
 use super::PANEL;
@@ -34,7 +35,6 @@ use half::bf16;
 use std::arch::asm;
 use std::arch::x86_64::*;
 use std::cell::Cell;
-use std::sync::OnceLock;
 
 /// Input pairs per tile step (an A tile row is 64 bytes = 16 pairs).
 pub(super) const PAIRS_PER_STEP: usize = 16;
@@ -45,46 +45,13 @@ const TILE_ROWS: usize = 16;
 /// Whether this CPU has AMX-TILE and AMX-BF16 and Linux granted this process the tile
 /// state (requested on the first call, once per process).
 pub(super) fn is_available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
-        // CPUID.(EAX=7, ECX=0):EDX bit 22 = AMX-BF16, bit 24 = AMX-TILE.
-        let leaf7 = __cpuid_count(7, 0);
-        let cpu = leaf7.edx & (1 << 22) != 0 && leaf7.edx & (1 << 24) != 0;
-        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-        const XFEATURE_XTILEDATA: libc::c_long = 18;
-        // SAFETY: arch_prctl with ARCH_REQ_XCOMP_PERM only changes this process's
-        // permitted XSAVE features; it returns an error where AMX is unsupported.
-        cpu && unsafe {
-            libc::syscall(
-                libc::SYS_arch_prctl,
-                ARCH_REQ_XCOMP_PERM,
-                XFEATURE_XTILEDATA,
-            ) == 0
-        }
-    })
-}
-
-/// The 64-byte tile configuration of palette 1.
-#[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
+    super::amx::available(AMX_TILE | AMX_BF16)
 }
 
 /// Tiles: 0-3 accumulators (row tile i, panel j at 2i + j), 4-5 A (row tile 0, 1),
 /// 6-7 B (panel 0, 1). Row tile 1 (tiles 2, 3, 5) is configured only when `rows1 > 0`.
 fn config(rows0: usize, rows1: usize) -> TileConfig {
-    let mut c = TileConfig {
-        palette: 1,
-        start_row: 0,
-        reserved: [0; 14],
-        colsb: [0; 16],
-        rows: [0; 16],
-    };
-    for (tile, rows) in [
+    TileConfig::new([
         (0, rows0),
         (1, rows0),
         (2, rows1),
@@ -93,13 +60,7 @@ fn config(rows0: usize, rows1: usize) -> TileConfig {
         (5, rows1),
         (6, TILE_ROWS),
         (7, TILE_ROWS),
-    ] {
-        if rows > 0 {
-            c.rows[tile] = rows as u8;
-            c.colsb[tile] = 64;
-        }
-    }
-    c
+    ])
 }
 
 /// Accumulator tiles of one block, stored: `acc[2i + j]` = row tile `i`, panel `j`,

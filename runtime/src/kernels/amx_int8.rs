@@ -17,6 +17,7 @@
 //! ([`is_available`]); each call loads its tile configuration and releases the tiles.
 #![cfg(all(target_arch = "x86_64", target_os = "linux"))]
 
+use super::amx::{TileConfig, AMX_INT8, AMX_TILE};
 use super::avx512::{column_mask, silu};
 use super::int8::{
     int8_row_stride, row_scale, row_tiles, PackedInt8GateUp, PackedInt8Matrix, QuadLane, INT8_STEP,
@@ -26,7 +27,6 @@ use std::arch::asm;
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 use std::ops::Range;
-use std::sync::OnceLock;
 
 /// Lanes (quad-rows) per B tile.
 const QUADS_PER_STEP: usize = INT8_STEP / 4;
@@ -46,49 +46,12 @@ const PAGE_HEAD: usize = 1024;
 /// Whether this CPU has AMX-TILE and AMX-INT8 and Linux granted this process the tile
 /// state (requested on the first call, once per process).
 pub(super) fn is_available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
-        // CPUID.(EAX=7, ECX=0):EDX bit 24 = AMX-TILE, bit 25 = AMX-INT8.
-        let leaf7 = __cpuid_count(7, 0);
-        let cpu = leaf7.edx & (1 << 24) != 0 && leaf7.edx & (1 << 25) != 0;
-        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-        const XFEATURE_XTILEDATA: libc::c_long = 18;
-        // SAFETY: arch_prctl with ARCH_REQ_XCOMP_PERM only changes this process's
-        // permitted XSAVE features; it returns an error where AMX is unsupported.
-        cpu && unsafe {
-            libc::syscall(
-                libc::SYS_arch_prctl,
-                ARCH_REQ_XCOMP_PERM,
-                XFEATURE_XTILEDATA,
-            ) == 0
-        }
-    })
-}
-
-/// The 64-byte tile configuration of palette 1.
-#[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
+    super::amx::available(AMX_TILE | AMX_INT8)
 }
 
 /// Tiles 0-3: accumulators (row tile i), `m` rows; 4-5: B, 16 rows; 6-7: A, `m` rows.
 fn config(m: usize) -> TileConfig {
-    let mut c = TileConfig {
-        palette: 1,
-        start_row: 0,
-        reserved: [0; 14],
-        colsb: [0; 16],
-        rows: [0; 16],
-    };
-    for tile in 0..8 {
-        c.rows[tile] = if tile == 4 || tile == 5 { TILE_ROWS } else { m } as u8;
-        c.colsb[tile] = 64;
-    }
-    c
+    TileConfig::new((0..8).map(|tile| (tile, if tile == 4 || tile == 5 { TILE_ROWS } else { m })))
 }
 
 /// The accumulator tiles of one block, stored: tile `i`, 16 rows x 16 i32.

@@ -17,6 +17,7 @@
 //! and sums exactly in i32 (AMX-INT8 tiles, AVX2 or portable loops, bit-identical); see
 //! the `int8` module docs.
 
+mod amx;
 mod amx_bf16;
 mod amx_int8;
 mod avx2;
