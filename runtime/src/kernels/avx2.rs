@@ -13,7 +13,7 @@
 //! the next block into L2.
 #![cfg(target_arch = "x86_64")]
 
-use super::{PackedGateUp, PackedMatrix, PANEL};
+use super::{PackedGateUp, PackedMatrix, EXP_LN2_HI, EXP_LN2_LO, EXP_POLY, PANEL};
 use std::arch::x86_64::*;
 
 /// Rows per `matmul` tile (2 x 6 accumulators + 2 lanes + 1 broadcast <= 16 ymm).
@@ -326,16 +326,10 @@ unsafe fn exp(x: __m256) -> __m256 {
         x,
         _mm256_set1_ps(std::f32::consts::LOG2_E),
     ));
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
-    let mut p = _mm256_set1_ps(1.987_569_1e-4);
-    for c in [
-        1.398_199_9e-3,
-        8.333_452e-3,
-        4.166_579_6e-2,
-        0.166_666_65,
-        0.5,
-    ] {
+    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_HI), x);
+    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_LO), r);
+    let mut p = _mm256_set1_ps(EXP_POLY[0]);
+    for &c in &EXP_POLY[1..] {
         p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
     }
     let r2 = _mm256_mul_ps(r, r);

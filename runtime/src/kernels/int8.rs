@@ -18,7 +18,7 @@
 //! sums and run the same f32 epilogue (the dequantization above, SiLU with the exp polynomial of the
 //! AVX-512 kernels, [`silu_exact`]), so their results are bit-identical.
 
-use super::{PackedGateUp, PackedMatrix, PANEL};
+use super::{PackedGateUp, PackedMatrix, EXP_LN2_HI, EXP_LN2_LO, EXP_POLY, PANEL};
 
 /// Inputs per tile step (an AMX A tile row is 64 bytes); the padded input width of a
 /// packed int8 weight is a multiple of it.
@@ -396,16 +396,10 @@ pub fn silu_exact(g: f32) -> f32 {
 fn exp_poly(x: f32) -> f32 {
     let x = x.clamp(-100.0, 100.0);
     let n = (x * std::f32::consts::LOG2_E).round_ties_even();
-    let r = (-n).mul_add(0.693_359_4, x);
-    let r = (-n).mul_add(-2.121_944_4e-4, r);
-    let mut p = 1.987_569_1e-4f32;
-    for c in [
-        1.398_199_9e-3,
-        8.333_452e-3,
-        4.166_579_6e-2,
-        0.166_666_65,
-        0.5,
-    ] {
+    let r = (-n).mul_add(EXP_LN2_HI, x);
+    let r = (-n).mul_add(EXP_LN2_LO, r);
+    let mut p = EXP_POLY[0];
+    for &c in &EXP_POLY[1..] {
         p = p.mul_add(r, c);
     }
     let y = p.mul_add(r * r, r + 1.0);

@@ -268,6 +268,22 @@ impl Kernel {
     }
 }
 
+/// Cephes' `exp` for the vector kernels (and the scalar twin of the int8 epilogue):
+/// `x - n ln2` in two parts (`EXP_LN2_HI`, `EXP_LN2_LO`), then a degree-6 polynomial
+/// whose coefficients, highest first, are `EXP_POLY` (about 2 ulp).
+pub(crate) const EXP_LN2_HI: f32 = 0.693_359_4;
+/// See [`EXP_LN2_HI`].
+pub(crate) const EXP_LN2_LO: f32 = -2.121_944_4e-4;
+/// See [`EXP_LN2_HI`].
+pub(crate) const EXP_POLY: [f32; 6] = [
+    1.987_569_1e-4,
+    1.398_199_9e-3,
+    8.333_452e-3,
+    4.166_579_6e-2,
+    0.166_666_65,
+    0.5,
+];
+
 /// `SiLU(g) = g * sigmoid(g)`, the scalar definition every kernel must match.
 #[inline]
 pub fn silu(g: f32) -> f32 {
