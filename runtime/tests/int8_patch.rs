@@ -134,31 +134,8 @@ fn int8_matches_an_independent_numpy_emulation_on_the_patch() {
     let hidden_path = dir.path().join("hidden.safetensors");
     let tensor = failpatch::tensor_file::OutTensor::f32("action_hidden", vec![H, D], &z);
     failpatch::tensor_file::write(&hidden_path, &[tensor]).unwrap();
-    let reference = |route: u32, precision: &str| -> (Vec<f64>, Vec<f64>) {
-        let out = dir
-            .path()
-            .join(format!("ref_{precision}_{route}.safetensors"));
-        let path = |p: &std::path::Path| p.to_str().unwrap().to_string();
-        common::reference(&[
-            "patch",
-            "--reb",
-            &path(&reb_path),
-            "--hidden",
-            &path(&hidden_path),
-            "--out",
-            &path(&out),
-            "--precision",
-            precision,
-            "--route",
-            &route.to_string(),
-        ]);
-        let dz = common::read(&out, "patched_hidden")
-            .data
-            .iter()
-            .zip(&z)
-            .map(|(p, &z)| p - z as f64)
-            .collect();
-        (dz, common::read(&out, "action").data)
+    let reference = |route: u32, precision: &str| {
+        common::reference_patch(dir.path(), &reb_path, &hidden_path, &z, precision, route)
     };
     for route in [1, 4, 8] {
         let (v, zp, _) = run(

@@ -69,32 +69,13 @@ fn split_routes_match_the_numpy_reference_and_one_thread() {
     let hidden_path = dir.path().join("hidden.safetensors");
     let tensor = failpatch::tensor_file::OutTensor::f32("action_hidden", vec![H, D], &z);
     failpatch::tensor_file::write(&hidden_path, &[tensor]).unwrap();
-    let path = |p: &std::path::Path| p.to_str().unwrap().to_string();
     for (precision, name, bound) in [
         (Precision::F32, "f32", 1e-5),
         (Precision::Bf16, "bf16", 5e-4),
     ] {
         for route in [1u32, 8] {
-            let out = dir.path().join(format!("ref_{name}_{route}.safetensors"));
-            common::reference(&[
-                "patch",
-                "--reb",
-                &path(&reb_path),
-                "--hidden",
-                &path(&hidden_path),
-                "--out",
-                &path(&out),
-                "--precision",
-                name,
-                "--route",
-                &route.to_string(),
-            ]);
-            let want: Vec<f64> = common::read(&out, "patched_hidden")
-                .data
-                .iter()
-                .zip(&z)
-                .map(|(p, &z)| p - z as f64)
-                .collect();
+            let (want, _) =
+                common::reference_patch(dir.path(), &reb_path, &hidden_path, &z, name, route);
             let mode = RouteMode::Expert(route);
             let (one, one_v, _) = run(&mut patcher(&reb, options(mode, precision, 1)), &z);
             for threads in [2, 3] {

@@ -48,6 +48,41 @@ pub fn reference_script(script: &str, args: &[&str]) {
     );
 }
 
+/// The numpy reference's patch of `hidden` (a safetensors file holding `z` as
+/// `action_hidden`) with `reb`, in `precision` on the forced `route`: `(dZ, v)` in f64.
+/// Its output is written into `dir`.
+pub fn reference_patch(
+    dir: &Path,
+    reb: &Path,
+    hidden: &Path,
+    z: &[f32],
+    precision: &str,
+    route: u32,
+) -> (Vec<f64>, Vec<f64>) {
+    let out = dir.join(format!("ref_{precision}_{route}.safetensors"));
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    reference(&[
+        "patch",
+        "--reb",
+        &path(reb),
+        "--hidden",
+        &path(hidden),
+        "--out",
+        &path(&out),
+        "--precision",
+        precision,
+        "--route",
+        &route.to_string(),
+    ]);
+    let dz = read(&out, "patched_hidden")
+        .data
+        .iter()
+        .zip(z)
+        .map(|(p, &z)| p - z as f64)
+        .collect();
+    (dz, read(&out, "action").data)
+}
+
 /// A tensor read back as f64 values with its shape.
 pub struct Values {
     pub shape: Vec<usize>,
