@@ -143,7 +143,10 @@ fn bf16_kernels_match_the_portable_bf16_fallback() {
     assert!(portable.set_bf16_kernel(Bf16Kernel::Portable));
     let portable = Arc::new(portable);
     let z = hidden_states(9);
-    for kernel in kernels::bf16_kernels("bf16_patch", &[Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16]) {
+    for kernel in kernels::bf16_kernels(
+        "bf16_patch",
+        &[Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16, Bf16Kernel::Avx2],
+    ) {
         let mut native = paper_reb();
         assert!(
             native.set_bf16_kernel(kernel),

@@ -49,6 +49,7 @@ fn patch_allocates_nothing_on_any_route_kernel_or_precision() {
         &[
             Bf16Kernel::Amx,
             Bf16Kernel::Avx512Bf16,
+            Bf16Kernel::Avx2,
             Bf16Kernel::Portable,
         ],
     )

@@ -181,7 +181,8 @@ static int one_of(const char *s, const char *const *names, int n) {
 
 static void test_info(fp_reb *reb, const char *reb_path) {
   static const char *const f32_kernels[] = {"avx512f", "avx2-fma", "portable"};
-  static const char *const bf16_kernels[] = {"amx-bf16", "avx512bf16", "bf16-portable"};
+  static const char *const bf16_kernels[] = {"amx-bf16", "avx512bf16", "avx2-bf16",
+                                              "bf16-portable"};
   struct fp_reb_info info, ref;
   memset(&info, 0x5A, sizeof info);
   info.struct_size = sizeof info;
@@ -194,7 +195,7 @@ static void test_info(fp_reb *reb, const char *reb_path) {
   CHECK(info.stored_dtype == FP_DTYPE_F32, "stored dtype %d", (int)info.stored_dtype);
   CHECK(info.has_action_proj, "the test REB carries action_proj");
   CHECK(one_of(info.kernel, f32_kernels, 3), "kernel %s", info.kernel ? info.kernel : "(null)");
-  CHECK(one_of(info.bf16_kernel, bf16_kernels, 3), "bf16 kernel %s",
+  CHECK(one_of(info.bf16_kernel, bf16_kernels, 4), "bf16 kernel %s",
         info.bf16_kernel ? info.bf16_kernel : "(null)");
   printf("test_reb: kernels %s, %s\n", info.kernel, info.bf16_kernel);
   /* The names are the kernels chosen at load: FAILPATCH_KERNEL=portable forces both. */

@@ -173,6 +173,7 @@ fn bf16_kernel_name(kernel: Bf16Kernel) -> &'static CStr {
     match kernel {
         Bf16Kernel::Amx => c"amx-bf16",
         Bf16Kernel::Avx512Bf16 => c"avx512bf16",
+        Bf16Kernel::Avx2 => c"avx2-bf16",
         Bf16Kernel::Portable => c"bf16-portable",
     }
 }
@@ -407,6 +408,7 @@ mod tests {
         for k in [
             Bf16Kernel::Amx,
             Bf16Kernel::Avx512Bf16,
+            Bf16Kernel::Avx2,
             Bf16Kernel::Portable,
         ] {
             assert_eq!(bf16_kernel_name(k).to_str().unwrap(), k.name());

@@ -69,7 +69,7 @@ unsafe fn accumulate<const R: usize, const NP: usize, const NV: usize>(
 /// Stores the first `valid` (1..=8) lanes of `v` to `dst`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn store_partial(dst: *mut f32, v: __m256, valid: usize) {
+pub(super) unsafe fn store_partial(dst: *mut f32, v: __m256, valid: usize) {
     if valid >= 8 {
         _mm256_storeu_ps(dst, v);
     } else {
@@ -82,7 +82,7 @@ unsafe fn store_partial(dst: *mut f32, v: __m256, valid: usize) {
 /// Loads the first `valid` (1..=8) values of `src`, zeros after.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn load_partial(src: *const f32, valid: usize) -> __m256 {
+pub(super) unsafe fn load_partial(src: *const f32, valid: usize) -> __m256 {
     if valid >= 8 {
         _mm256_loadu_ps(src)
     } else {
@@ -94,17 +94,17 @@ unsafe fn load_partial(src: *const f32, valid: usize) -> __m256 {
 
 /// Where a k-block sits and whether its tile prefetches the next one.
 #[derive(Clone, Copy)]
-struct Block {
+pub(super) struct Block {
     /// First k step.
-    k0: usize,
+    pub(super) k0: usize,
     /// Steps in the block.
-    kn: usize,
+    pub(super) kn: usize,
     /// The first block of the panel (partial sums start at zero).
-    first: bool,
+    pub(super) first: bool,
     /// The last block (the epilogue runs).
-    last: bool,
+    pub(super) last: bool,
     /// Prefetch distance in lanes (the first row tile of a block only).
-    prefetch: Option<usize>,
+    pub(super) prefetch: Option<usize>,
 }
 
 /// One tile of `matmul` over one k-block: rows `r0..r0+R`, panel `p`; partial sums are
@@ -214,7 +214,7 @@ unsafe fn swiglu_tile<const R: usize>(
 }
 
 /// Row tiles of at most `mr` rows, as even as possible (50 rows, 6: five of 6, four of 5).
-fn tile_rows(rows: usize, mr: usize, t: usize) -> (usize, usize) {
+pub(super) fn tile_rows(rows: usize, mr: usize, t: usize) -> (usize, usize) {
     let tiles = rows.div_ceil(mr);
     let (base, extra) = (rows / tiles, rows % tiles);
     let r0 = t * base + t.min(extra);
@@ -222,7 +222,7 @@ fn tile_rows(rows: usize, mr: usize, t: usize) -> (usize, usize) {
 }
 
 /// The k-blocks of `k` steps, `kc` at a time.
-fn blocks(k: usize, kc: usize) -> impl Iterator<Item = Block> {
+pub(super) fn blocks(k: usize, kc: usize) -> impl Iterator<Item = Block> {
     let count = k.div_ceil(kc).max(1);
     (0..count).map(move |b| Block {
         k0: b * kc,
@@ -307,7 +307,7 @@ pub unsafe fn swiglu(x: &[f32], rows: usize, w: &PackedGateUp, out: &mut [f32]) 
 /// `SiLU(g) = g / (1 + exp(-g))`, vectorised.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn silu(g: __m256) -> __m256 {
+pub(super) unsafe fn silu(g: __m256) -> __m256 {
     let e = exp(_mm256_sub_ps(_mm256_setzero_ps(), g));
     _mm256_div_ps(g, _mm256_add_ps(_mm256_set1_ps(1.0), e))
 }

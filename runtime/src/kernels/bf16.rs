@@ -9,9 +9,10 @@
 //! ([`bf16_row_stride`]); the padding column is zero.
 //!
 //! The kernel is chosen once ([`Bf16Kernel::detect`]): AMX-BF16 tiles where the CPU and
-//! the OS allow them, else AVX512-BF16, otherwise a portable kernel that computes with the same bf16-rounded weights and
-//! activations in f32, in the same order as `vdpbf16ps` (per pair: odd product, then
-//! even), so both agree to the last bit of the accumulation on ordinary inputs.
+//! the OS allow them, else AVX512-BF16, else AVX2+FMA (bf16 widened to f32 in registers),
+//! otherwise a portable kernel. The last two compute with the same bf16-rounded weights
+//! and activations in f32, in the same order as `vdpbf16ps` (per pair: odd product, then
+//! even), so all three agree to the last bit of the accumulation on ordinary inputs.
 
 use super::{silu, PackedGateUp, PackedMatrix, PANEL};
 use half::bf16;
@@ -197,6 +198,9 @@ pub enum Bf16Kernel {
     Amx,
     /// AVX512-BF16 micro-kernels (10 rows x 32 columns per tile, `vdpbf16ps`).
     Avx512Bf16,
+    /// AVX2+FMA micro-kernels: bf16 widened to f32, multiplied with FMAs (6 rows x 16
+    /// columns per tile); bit-identical to the portable kernel, at the f32 kernels' speed.
+    Avx2,
     /// Portable loops: the same bf16-rounded operands multiplied and summed in f32.
     Portable,
 }
@@ -208,7 +212,7 @@ impl Bf16Kernel {
         if std::env::var("FAILPATCH_KERNEL").is_ok_and(|v| v == "portable") {
             return Bf16Kernel::Portable;
         }
-        [Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16]
+        [Bf16Kernel::Amx, Bf16Kernel::Avx512Bf16, Bf16Kernel::Avx2]
             .into_iter()
             .find(|k| k.is_supported())
             .unwrap_or(Bf16Kernel::Portable)
@@ -225,6 +229,11 @@ impl Bf16Kernel {
                     && std::arch::is_x86_feature_detected!("avx512vl")
                     && std::arch::is_x86_feature_detected!("avx512bf16")
             }
+            #[cfg(target_arch = "x86_64")]
+            Bf16Kernel::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
             #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
             Bf16Kernel::Amx => {
                 Bf16Kernel::Avx512Bf16.is_supported() && super::amx_bf16::is_available()
@@ -232,7 +241,7 @@ impl Bf16Kernel {
             #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
             Bf16Kernel::Amx => false,
             #[cfg(not(target_arch = "x86_64"))]
-            Bf16Kernel::Avx512Bf16 => false,
+            Bf16Kernel::Avx512Bf16 | Bf16Kernel::Avx2 => false,
         }
     }
 
@@ -241,6 +250,7 @@ impl Bf16Kernel {
         match self {
             Bf16Kernel::Amx => "amx-bf16",
             Bf16Kernel::Avx512Bf16 => "avx512bf16",
+            Bf16Kernel::Avx2 => "avx2-bf16",
             Bf16Kernel::Portable => "bf16-portable",
         }
     }
@@ -261,6 +271,9 @@ impl Bf16Kernel {
             Bf16Kernel::Avx512Bf16 | Bf16Kernel::Amx => unsafe {
                 super::avx512_bf16::convert(x, rows, cols, out)
             },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Avx2` is only used after `is_supported`; lengths checked above.
+            Bf16Kernel::Avx2 => unsafe { super::avx2_bf16::convert(x, rows, cols, out) },
             _ => convert_portable(x, rows, cols, out),
         }
     }
@@ -294,6 +307,9 @@ impl Bf16Kernel {
             Bf16Kernel::Avx512Bf16 | Bf16Kernel::Amx => unsafe {
                 super::avx512_bf16::matmul(x, rows, w, bias, out)
             },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `convert`.
+            Bf16Kernel::Avx2 => unsafe { super::avx2_bf16::matmul(x, rows, w, bias, out) },
             _ => matmul_portable(x, rows, w, bias, out),
         }
     }
@@ -322,6 +338,9 @@ impl Bf16Kernel {
             Bf16Kernel::Avx512Bf16 | Bf16Kernel::Amx => unsafe {
                 super::avx512_bf16::swiglu(x, rows, w, out)
             },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `convert`.
+            Bf16Kernel::Avx2 => unsafe { super::avx2_bf16::swiglu(x, rows, w, out) },
             _ => swiglu_portable(x, rows, w, out),
         }
     }

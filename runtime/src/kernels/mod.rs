@@ -21,6 +21,7 @@ mod amx;
 mod amx_bf16;
 mod amx_int8;
 mod avx2;
+mod avx2_bf16;
 mod avx2_int8;
 mod avx512;
 mod avx512_bf16;
@@ -405,6 +406,7 @@ mod tests {
         let all = [
             Bf16Kernel::Amx,
             Bf16Kernel::Avx512Bf16,
+            Bf16Kernel::Avx2,
             Bf16Kernel::Portable,
         ];
         super::test_kernels::bf16_kernels("kernels unit tests", &all)
@@ -539,9 +541,20 @@ mod tests {
                 }
                 // AMX sums in its own order (checked against the reference above only).
                 if kernel != Bf16Kernel::Amx {
-                    results.push(out);
+                    results.push((kernel, out));
                 }
             }
+            // The AVX2 kernel's FMAs add the same exact bf16 products as the portable
+            // kernel, in the same order and blocks: bit-identical.
+            let by = |k| results.iter().find(|(kernel, _)| *kernel == k);
+            if let (Some((_, a)), Some((_, b))) = (by(Bf16Kernel::Avx2), by(Bf16Kernel::Portable)) {
+                let same = a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{rows}x{out_dim}x{in_dim}: avx2-bf16 differs from bf16-portable"
+                );
+            }
+            let results: Vec<Vec<f32>> = results.into_iter().map(|(_, out)| out).collect();
             // The AVX512-BF16 kernel and the portable fallback sum the same products in
             // the same order: they agree to the last bit (or nearly, should the hardware
             // round the pair's two products differently).

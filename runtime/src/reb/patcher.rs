@@ -45,8 +45,9 @@ pub enum Precision {
     /// traffic and, with AMX-BF16 tiles (or AVX512-BF16), more multiply-adds per
     /// instruction (AMX: about 3.5x faster than f32 on the paper shapes). Relative
     /// (Frobenius) error of `dZ` about 4e-3 on the paper shapes (of `Z'` and `v` about
-    /// 3e-4); without AVX512-BF16 a portable kernel computes the same rounded products
-    /// in f32 (bit-identical to the AVX512-BF16 kernel; AMX differs by ~1e-6).
+    /// 3e-4); without AVX512-BF16, AVX2 FMAs (or a portable kernel) compute the same
+    /// rounded products in f32 (bit-identical to the AVX512-BF16 kernel; AMX differs by
+    /// ~1e-6), at about the f32 speed.
     Bf16,
     /// int8 weights (symmetric, one scale per output channel, quantized when the
     /// patcher is created) and int8 activations (`Z` and the SwiGLU layer, one scale
@@ -339,8 +340,8 @@ impl Patcher {
             Precision::Bf16 => {
                 if reb.bf16_kernel() == crate::kernels::Bf16Kernel::Portable {
                     tracing::warn!(
-                        "bf16 precision on a CPU without AMX-BF16 or AVX512-BF16 runs the \
-                         portable bf16 kernel, several times slower than f32 here"
+                        "bf16 precision on a CPU without AMX-BF16, AVX512-BF16 or AVX2 runs \
+                         the portable bf16 kernel, several times slower than f32 here"
                     );
                 }
                 match &split {
