@@ -13,6 +13,7 @@ use failpatch::reb::{export_reb_onnx, onnx_export, RebWeights};
 use failpatch::reb::{InitOptions, OnnxVariant};
 use failpatch::rt::ThreadPlacement;
 use failpatch::{Patcher, PatcherOptions, Precision, Reb, RouteMode};
+use failpatch_cli::fma_peak::fma_peak_gflops;
 use failpatch_cli::latency::LatencySummary;
 use failpatch_cli::latency_plot::write_histogram_svg;
 use failpatch_testkit::{write_test_policy, TestPolicyOptions};
@@ -152,6 +153,15 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         reb.bf16_kernel().name(),
         deadline.as_micros()
     );
+    // The compute ceiling the expert rows are set against (measured before any load).
+    let fma_peak = fma_peak_gflops(reb.kernel());
+    if let Some(peak) = fma_peak {
+        println!(
+            "f32 FMA peak of one core ({}, 12 chains): {peak:.1} GFLOP/s; an expert step is {:.1} MFLOP",
+            reb.kernel().name(),
+            expert_flops(rows, d, dims.expert_dim) / 1e6
+        );
+    }
     if let Some(dir) = &args.plots {
         std::fs::create_dir_all(dir)
             .map_err(|e| format!("cannot create plot directory {}: {e}", dir.display()))?;
@@ -199,7 +209,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<(), String> {
         let scenario_names: Vec<_> = args.scenario.iter().map(|&s| scenario_name(s)).collect();
         let document = serde_json::json!({
             "failpatch": failpatch::VERSION,
-            "machine": machine_json(reb.kernel().name(), reb.bf16_kernel().name()),
+            "machine": machine_json(reb.kernel().name(), reb.bf16_kernel().name(), fma_peak),
             "settings": {
                 "scenario": scenario_names.join(","),
                 "iters": iters,
@@ -536,10 +546,20 @@ fn file_slug(title: &str) -> String {
     slug.trim_matches('-').to_string()
 }
 
+/// Multiply-add flops of one expert route on `rows` rows: gate, up (`d -> d_e`) and down
+/// (`d_e -> d`), 2 flops per multiply-add.
+fn expert_flops(rows: usize, d: usize, d_e: usize) -> f64 {
+    (2 * rows * 3 * d * d_e) as f64
+}
+
 /// The machine a bench ran on: CPU model and the flags the kernels care about (from
-/// /proc/cpuinfo), logical cores, OS kernel release, and the patch kernels chosen (f32
-/// and bf16).
-fn machine_json(patch_kernel: &str, patch_bf16_kernel: &str) -> serde_json::Value {
+/// /proc/cpuinfo), logical cores, OS kernel release, the patch kernels chosen (f32 and
+/// bf16) and one core's measured f32 FMA peak.
+fn machine_json(
+    patch_kernel: &str,
+    patch_bf16_kernel: &str,
+    fma_peak_gflops: Option<f64>,
+) -> serde_json::Value {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let field = |name: &str| {
         cpuinfo.lines().find_map(|line| {
@@ -581,6 +601,7 @@ fn machine_json(patch_kernel: &str, patch_bf16_kernel: &str) -> serde_json::Valu
         "os_release": std::fs::read_to_string("/proc/sys/kernel/osrelease").ok().map(|s| s.trim().to_string()),
         "patch_kernel": patch_kernel,
         "patch_bf16_kernel": patch_bf16_kernel,
+        "fma_peak_gflops": fma_peak_gflops,
     })
 }
 

@@ -176,8 +176,8 @@ impl PackedGateUp {
 pub enum Kernel {
     /// AVX-512F micro-kernels (10 rows x 32 columns per tile), FMA with broadcast loads.
     Avx512,
-    /// AVX2+FMA micro-kernels (6 rows x 16 columns per tile; 3 rows x gate and up for
-    /// SwiGLU).
+    /// AVX2+FMA micro-kernels (6 rows x 16 columns per tile; SwiGLU runs the tile over
+    /// the gate panel, then the up panel).
     Avx2,
     /// Portable Rust loops the compiler vectorises for the baseline target.
     Portable,
