@@ -439,6 +439,12 @@ fn bench_shm_roundtrip_writes_json_with_both_transports() {
         "{doc}"
     );
     assert!(doc["machine"]["patch_kernel"].is_string(), "{doc}");
+    // The FMA peak is measured for the vector kernels and absent (null) for the portable.
+    let peak = &doc["machine"]["fma_peak_gflops"];
+    match doc["machine"]["patch_kernel"].as_str() {
+        Some("portable") => assert!(peak.is_null(), "{doc}"),
+        _ => assert!(peak.as_f64().is_some_and(|g| g > 1.0), "{doc}"),
+    }
     let rows = doc["results"].as_array().unwrap();
     for transport in ["shm", "uds"] {
         for metric in ["round_trip", "compute", "transport"] {
