@@ -97,6 +97,7 @@ fn gemm(c: &mut Criterion) {
     for kernel in [
         Bf16Kernel::Amx,
         Bf16Kernel::Avx512Bf16,
+        Bf16Kernel::Avx2,
         Bf16Kernel::Portable,
     ] {
         if !kernel.is_supported() {
@@ -342,6 +343,7 @@ fn expert_row(c: &mut Criterion) {
     for kernel in [
         Bf16Kernel::Amx,
         Bf16Kernel::Avx512Bf16,
+        Bf16Kernel::Avx2,
         Bf16Kernel::Portable,
     ] {
         if !kernel.is_supported() {
