@@ -1,10 +1,13 @@
 //! AVX2 int8 kernels for CPUs without AMX (and without AVX-512): the k-quad lanes are
 //! sign-extended to i16 (4 columns x 4 inputs per register) and multiplied with the
 //! row's 4 inputs broadcast by `vpmaddwd`, summing exactly in i32 (a pair of products
-//! is at most 2 * 127^2). A tile is up to 2 rows x one panel (8 accumulators; 2 rows
-//! measured 3% faster than 3 on our AVX2 host, an AMD EPYC); panels run outer, so a panel (at most 16 KB on the paper shapes) stays in L1 over the row
-//! tiles. The epilogue is the portable one (scalar f32, [`super::silu_exact`]), so the
-//! results are bit-identical to the portable kernel.
+//! is at most 2 * 127^2). A tile is up to 2 rows x one panel (8 accumulators; 3 rows
+//! spill registers and ran 20-80 % slower on our AVX2 host, an AMD EPYC); panels run
+//! outer, so a panel (at most 16 KB on the paper shapes) stays in L1 over the row tiles.
+//! A tile widens its rows to i16 first, once for gate and up (8 % faster SwiGLU than a
+//! broadcast and a sign extension per row and step). The epilogue is the portable one
+//! (scalar f32, [`super::silu_exact`]), so the results are bit-identical to the
+//! portable kernel.
 #![cfg(target_arch = "x86_64")]
 
 use super::int8::{
@@ -13,24 +16,31 @@ use super::int8::{
 use super::PANEL;
 use std::arch::x86_64::*;
 
-/// Rows per tile: 2 x 4 accumulators, 2 broadcast rows and one weight register.
+/// Rows per tile: 2 x 4 accumulators, 2 broadcast rows, one weight register and one
+/// product.
 const MR: usize = 2;
+/// Input quads of a row tile widened to i16 at a time (1024 inputs: 2 KiB per row).
+const XC: usize = 256;
 
-/// The exact integer sums of `R` rows of `x` (byte stride `ldx`) against `panel`.
+/// Rows of a tile widened to i16, one quad (4 inputs) per `i64`.
+type Widened = [[i64; XC]; MR];
+
+/// Adds the products of `R` widened rows (`xw`, quads `0..qn`) and quads
+/// `q0..q0 + qn` of `panel` to `acc` (register `c` of a row: columns `4c..4c + 4`, two
+/// halves of the quad each).
 #[target_feature(enable = "avx2")]
 #[inline]
-unsafe fn accumulate<const R: usize>(
-    x: *const i8,
-    ldx: usize,
+unsafe fn accumulate_chunk<const R: usize>(
+    mut acc: [[__m256i; 4]; R],
+    xw: &Widened,
     panel: &[QuadLane],
-) -> [[i32; PANEL]; R] {
-    let mut acc = [[_mm256_setzero_si256(); 4]; R];
-    for (q, lane) in panel.iter().enumerate() {
-        let xb: [__m256i; R] = std::array::from_fn(|r| {
-            let quad = x.add(r * ldx + 4 * q).cast::<i32>().read_unaligned();
-            _mm256_cvtepi8_epi16(_mm_set1_epi32(quad))
-        });
-        let w = lane.0.as_ptr().cast::<__m128i>();
+    (q0, qn): (usize, usize),
+) -> [[__m256i; 4]; R] {
+    // `q` indexes the widened rows and the panel alike.
+    #[allow(clippy::needless_range_loop)]
+    for q in 0..qn {
+        let xb: [__m256i; R] = std::array::from_fn(|r| _mm256_set1_epi64x(xw[r][q]));
+        let w = panel.as_ptr().add(q0 + q).cast::<__m128i>();
         // One weight register at a time, shared by the rows (indexing keeps that order).
         #[allow(clippy::needless_range_loop)]
         for c in 0..4 {
@@ -41,49 +51,79 @@ unsafe fn accumulate<const R: usize>(
             }
         }
     }
+    acc
+}
+
+/// The exact integer sums of `R` rows of `x` (byte stride `ldx`) against each of `NP`
+/// panels (gate and up share one widening). The rows are widened to i16 a chunk at a
+/// time (16 inputs per instruction), so a step broadcasts a quad with one load instead
+/// of a broadcast and a sign extension per row.
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn accumulate<const R: usize, const NP: usize>(
+    x: *const i8,
+    ldx: usize,
+    panels: [&[QuadLane]; NP],
+    xw: &mut Widened,
+) -> [[[i32; PANEL]; R]; NP] {
+    let mut acc = [[[_mm256_setzero_si256(); 4]; R]; NP];
+    let quads = panels[0].len();
+    let mut q0 = 0;
+    while q0 < quads {
+        // Whole tile steps of 16 quads: the padded input width is a multiple of them.
+        let qn = (quads - q0).min(XC);
+        for (r, dst) in xw.iter_mut().enumerate().take(R) {
+            let (src, dst) = (x.add(r * ldx + 4 * q0), dst.as_mut_ptr().cast::<i16>());
+            for i in (0..4 * qn).step_by(16) {
+                let v = _mm256_cvtepi8_epi16(_mm_loadu_si128(src.add(i).cast()));
+                _mm256_storeu_si256(dst.add(i).cast(), v);
+            }
+        }
+        for (acc_j, panel) in acc.iter_mut().zip(panels) {
+            *acc_j = accumulate_chunk::<R>(*acc_j, xw, panel, (q0, qn));
+        }
+        q0 += qn;
+    }
     // Register c, element i: column 4c + i / 2, half i % 2 of its 4 inputs.
-    std::array::from_fn(|r| {
-        let parts: [[i32; 8]; 4] = std::mem::transmute(acc[r]);
-        std::array::from_fn(|col| {
-            let (c, i) = (col / 4, 2 * (col % 4));
-            parts[c][i] + parts[c][i + 1]
+    acc.map(|acc_j| {
+        std::array::from_fn(|r| {
+            let parts: [[i32; 8]; 4] = std::mem::transmute(acc_j[r]);
+            std::array::from_fn(|col| {
+                let (c, i) = (col / 4, 2 * (col % 4));
+                parts[c][i] + parts[c][i + 1]
+            })
         })
     })
 }
 
-/// [`accumulate`] for `rows` (1..=2) rows.
+/// The dequantized outputs of rows `r0..r0 + rows` (1..=MR) against panels `ps` of `w`.
 #[target_feature(enable = "avx2")]
 #[inline]
-unsafe fn accumulate_rows(
-    x: *const i8,
-    ldx: usize,
-    rows: usize,
-    panel: &[QuadLane],
-) -> [[i32; PANEL]; MR] {
-    let mut out = [[0; PANEL]; MR];
-    match rows {
-        1 => out[..1].copy_from_slice(&accumulate::<1>(x, ldx, panel)),
-        _ => out = accumulate::<MR>(x, ldx, panel),
-    }
-    out
-}
-
-/// The dequantized outputs of rows `r0..r0 + rows` against panel `p` of `w`.
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn dequantized(
+unsafe fn dequantized<const NP: usize>(
     x: &[i8],
     x_scales: &[f32],
     (r0, rows): (usize, usize),
     w: &PackedInt8Matrix,
-    p: usize,
-) -> [[f32; PANEL]; MR] {
+    ps: [usize; NP],
+    xw: &mut Widened,
+) -> [[[f32; PANEL]; MR]; NP] {
     let ldx = int8_row_stride(w.in_dim());
-    let acc = accumulate_rows(x.as_ptr().add(r0 * ldx), ldx, rows, w.panel(p));
-    let s_w = w.panel_scales(p);
-    std::array::from_fn(|r| {
-        let s_x = x_scales.get(r0 + r).copied().unwrap_or(0.0);
-        std::array::from_fn(|c| acc[r][c] as f32 * (s_x * s_w[c]))
+    let x0 = x.as_ptr().add(r0 * ldx);
+    let panels = ps.map(|p| w.panel(p));
+    let mut acc = [[[0; PANEL]; MR]; NP];
+    if rows == 1 {
+        for (a, one) in acc.iter_mut().zip(accumulate::<1, NP>(x0, ldx, panels, xw)) {
+            a[0] = one[0];
+        }
+    } else {
+        acc = accumulate::<MR, NP>(x0, ldx, panels, xw);
+    }
+    std::array::from_fn(|j| {
+        let s_w = w.panel_scales(ps[j]);
+        std::array::from_fn(|r| {
+            let s_x = x_scales.get(r0 + r).copied().unwrap_or(0.0);
+            std::array::from_fn(|c| acc[j][r][c] as f32 * (s_x * s_w[c]))
+        })
     })
 }
 
@@ -100,11 +140,12 @@ pub unsafe fn matmul(
     out: &mut [f32],
 ) {
     let n = w.out_dim();
+    let mut xw = [[0i64; XC]; MR];
     for p in 0..w.panels() {
         let cols = (n - p * PANEL).min(PANEL);
         for r0 in (0..rows).step_by(MR) {
             let tile = (rows - r0).min(MR);
-            let y = dequantized(x, x_scales, (r0, tile), w, p);
+            let [y] = dequantized(x, x_scales, (r0, tile), w, [p], &mut xw);
             for (r, y_r) in y.iter().enumerate().take(tile) {
                 out[(r0 + r) * n + p * PANEL..][..cols].copy_from_slice(&y_r[..cols]);
             }
@@ -126,12 +167,12 @@ pub unsafe fn swiglu(
 ) {
     let n = w.hidden_dim();
     let m = w.interleaved();
+    let mut xw = [[0i64; XC]; MR];
     for p in 0..n.div_ceil(PANEL) {
         let cols = (n - p * PANEL).min(PANEL);
         for r0 in (0..rows).step_by(MR) {
             let tile = (rows - r0).min(MR);
-            let g = dequantized(x, x_scales, (r0, tile), m, 2 * p);
-            let u = dequantized(x, x_scales, (r0, tile), m, 2 * p + 1);
+            let [g, u] = dequantized(x, x_scales, (r0, tile), m, [2 * p, 2 * p + 1], &mut xw);
             for r in 0..tile {
                 let dst = &mut out[(r0 + r) * n + p * PANEL..][..cols];
                 for (c, o) in dst.iter_mut().enumerate() {

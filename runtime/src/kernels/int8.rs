@@ -624,6 +624,8 @@ mod tests {
             (50, 48, 1024),
             (70, 33, 96),
             (130, 20, 64),
+            // More inputs than the AVX2 kernel widens at once (1024): two chunks.
+            (7, 24, 1500),
         ] {
             let (x, s_x) = quantized_input(rows, in_dim, &mut seed);
             let w: Vec<f32> = (0..out_dim * in_dim).map(|_| lcg(&mut seed)).collect();
@@ -646,7 +648,13 @@ mod tests {
     #[test]
     fn swiglu_is_exact_on_every_kernel() {
         let mut seed = 11;
-        for &(rows, hidden, in_dim) in &[(1, 3, 4), (10, 16, 16), (12, 40, 24), (50, 70, 1024)] {
+        for &(rows, hidden, in_dim) in &[
+            (1, 3, 4),
+            (10, 16, 16),
+            (12, 40, 24),
+            (50, 70, 1024),
+            (5, 20, 1100),
+        ] {
             let (x, s_x) = quantized_input(rows, in_dim, &mut seed);
             let g: Vec<f32> = (0..hidden * in_dim).map(|_| 4.0 * lcg(&mut seed)).collect();
             let u: Vec<f32> = (0..hidden * in_dim).map(|_| lcg(&mut seed)).collect();
