@@ -262,16 +262,14 @@ pub unsafe fn convert(x: &[f32], rows: usize, cols: usize, out: &mut [bf16]) {
             _mm256_storeu_si256(dst.add(c).cast(), v);
             c += 16;
         }
-        if c < cols {
-            let (lo, hi) = (load_partial(src.add(c), cols - c), {
-                let rest = cols - c;
-                if rest > 8 {
-                    load_partial(src.add(c + 8), rest - 8)
-                } else {
-                    _mm256_setzero_ps()
-                }
-            });
-            store_bf16(dst.add(c), to_bf16(lo, hi), cols - c);
+        let rest = cols - c;
+        if rest > 0 {
+            let lo = load_partial(src.add(c), rest);
+            let hi = match rest > 8 {
+                true => load_partial(src.add(c + 8), rest - 8),
+                false => _mm256_setzero_ps(),
+            };
+            store_bf16(dst.add(c), to_bf16(lo, hi), rest);
         }
         for i in cols..stride {
             *dst.add(i) = bf16::ZERO;
