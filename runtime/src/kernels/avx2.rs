@@ -92,6 +92,78 @@ pub(super) unsafe fn load_partial(src: *const f32, valid: usize) -> __m256 {
     }
 }
 
+/// A row tile's sums: `R` rows x one panel, `tile[r][h]` holding columns `8h..8h+8`.
+pub(super) type Tile<const R: usize> = [[__m256; HALVES]; R];
+
+/// The first column and valid lanes of half `h` of the panel at column `col` in an
+/// output `n` wide, or `None` past its edge.
+fn half_at(col: usize, n: usize, h: usize) -> Option<(usize, usize)> {
+    let c = col + 8 * h;
+    (c < n).then(|| (c, (n - c).min(8)))
+}
+
+/// Loads a tile's partial sums from `out` (rows `r0..r0+R` of stride `n`, the panel at
+/// column `col`); lanes past `n` are zero.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn load_out<const R: usize>(
+    out: &[f32],
+    (r0, n, col): (usize, usize, usize),
+) -> Tile<R> {
+    let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
+    for (r, acc_r) in acc.iter_mut().enumerate() {
+        for (h, a) in acc_r.iter_mut().enumerate() {
+            if let Some((c, valid)) = half_at(col, n, h) {
+                *a = load_partial(out.as_ptr().add((r0 + r) * n + c), valid);
+            }
+        }
+    }
+    acc
+}
+
+/// Stores a tile to `out` (as in [`load_out`]) plus `bias` per column (zero without
+/// one); lanes past `n` are not written.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn store_out<const R: usize>(
+    acc: &Tile<R>,
+    out: &mut [f32],
+    (r0, n, col): (usize, usize, usize),
+    bias: Option<&[f32]>,
+) {
+    for h in 0..HALVES {
+        let Some((c, valid)) = half_at(col, n, h) else {
+            break;
+        };
+        let b = match bias {
+            Some(b) => load_partial(b.as_ptr().add(c), valid),
+            None => _mm256_setzero_ps(),
+        };
+        for (r, acc_r) in acc.iter().enumerate() {
+            let dst = out.as_mut_ptr().add((r0 + r) * n + c);
+            store_partial(dst, _mm256_add_ps(acc_r[h], b), valid);
+        }
+    }
+}
+
+/// Loads a tile of whole-panel partial sums whose row `r` starts at `row0 + r * stride`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn load_rows<const R: usize>(row0: *const f32, stride: usize) -> Tile<R> {
+    std::array::from_fn(|r| std::array::from_fn(|h| _mm256_loadu_ps(row0.add(r * stride + 8 * h))))
+}
+
+/// Stores a tile as [`load_rows`] reads it.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn store_rows<const R: usize>(acc: &Tile<R>, row0: *mut f32, stride: usize) {
+    for (r, acc_r) in acc.iter().enumerate() {
+        for (h, a) in acc_r.iter().enumerate() {
+            _mm256_storeu_ps(row0.add(r * stride + 8 * h), *a);
+        }
+    }
+}
+
 /// Where a k-block sits and whether its tile prefetches the next one.
 #[derive(Clone, Copy)]
 pub(super) struct Block {
@@ -120,33 +192,15 @@ unsafe fn matmul_tile<const R: usize>(
     bias: Option<&[f32]>,
     out: &mut [f32],
 ) {
-    let (k, n) = (w.in_dim, w.out_dim);
-    let col = p * PANEL;
-    let halves = |h: usize| (col + 8 * h < n).then(|| (col + 8 * h, (n - col - 8 * h).min(8)));
-    let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
-    if !block.first {
-        for (r, acc_r) in acc.iter_mut().enumerate() {
-            for (h, a) in acc_r.iter_mut().enumerate() {
-                if let Some((c, valid)) = halves(h) {
-                    *a = load_partial(out.as_ptr().add((r0 + r) * n + c), valid);
-                }
-            }
-        }
-    }
+    let (k, at) = (w.in_dim, (r0, w.out_dim, p * PANEL));
+    let acc = match block.first {
+        true => [[_mm256_setzero_ps(); HALVES]; R],
+        false => load_out::<R>(out, at),
+    };
     let panel = [w.panel(p).as_ptr().cast::<f32>().add(block.k0 * PANEL)];
     let x0 = x.as_ptr().add(r0 * k + block.k0);
     let acc = accumulate::<R, 1, HALVES>(acc, x0, k, block.kn, panel, block.prefetch);
-    for h in 0..HALVES {
-        let Some((c, valid)) = halves(h) else { break };
-        let b = match (block.last, bias) {
-            (true, Some(b)) => load_partial(b.as_ptr().add(c), valid),
-            _ => _mm256_setzero_ps(),
-        };
-        for (r, acc_r) in acc.iter().enumerate() {
-            let dst = out.as_mut_ptr().add((r0 + r) * n + c);
-            store_partial(dst, _mm256_add_ps(acc_r[h], b), valid);
-        }
-    }
+    store_out(&acc, out, at, bias.filter(|_| block.last));
 }
 
 /// One tile of `swiglu` over one k-block: rows `r0..r0+R` of `x` against gate panel `p`,
@@ -171,26 +225,21 @@ unsafe fn swiglu_tile<const R: usize>(
     let x0 = x.as_ptr().add(r0 * k + block.k0);
     let mut sums = [[[_mm256_setzero_ps(); HALVES]; R]; 2];
     for (which, lanes) in [gate, up].into_iter().enumerate() {
-        let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
-        if !block.first {
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                let row = partial[r0 - s0 + r].as_ptr().add(which * PANEL);
-                for (h, a) in acc_r.iter_mut().enumerate() {
-                    *a = _mm256_loadu_ps(row.add(8 * h));
-                }
-            }
-        }
+        // Row `r0 - s0` of the partial sums, this panel's half (gate, then up).
+        let row0 = partial
+            .as_mut_ptr()
+            .cast::<f32>()
+            .add((r0 - s0) * 2 * PANEL + which * PANEL);
+        let acc = match block.first {
+            true => [[_mm256_setzero_ps(); HALVES]; R],
+            false => load_rows::<R>(row0, 2 * PANEL),
+        };
         let panel = [lanes.as_ptr().cast::<f32>().add(block.k0 * PANEL)];
         let acc = accumulate::<R, 1, HALVES>(acc, x0, k, block.kn, panel, block.prefetch);
         if block.last {
             sums[which] = acc;
         } else {
-            for (r, acc_r) in acc.iter().enumerate() {
-                let row = partial[r0 - s0 + r].as_mut_ptr().add(which * PANEL);
-                for (h, a) in acc_r.iter().enumerate() {
-                    _mm256_storeu_ps(row.add(8 * h), *a);
-                }
-            }
+            store_rows(&acc, row0, 2 * PANEL);
         }
     }
     if !block.last {

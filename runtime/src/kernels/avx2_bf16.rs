@@ -19,7 +19,9 @@
 //! weight memory and matches what an AMX host computes.
 #![cfg(target_arch = "x86_64")]
 
-use super::avx2::{blocks, load_partial, silu, store_partial, tile_rows, Block};
+use super::avx2::{
+    blocks, load_out, load_partial, load_rows, silu, store_out, store_rows, tile_rows, Block,
+};
 use super::bf16::{bf16_row_stride, PackedBf16GateUp, PackedBf16Matrix, PairLane};
 use super::PANEL;
 use half::bf16;
@@ -127,32 +129,14 @@ unsafe fn matmul_tile<const R: usize>(
     out: &mut [f32],
     xf: &Widened,
 ) {
-    let n = w.out_dim();
-    let col = p * PANEL;
-    let halves = |h: usize| (col + 8 * h < n).then(|| (col + 8 * h, (n - col - 8 * h).min(8)));
-    let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
-    if !block.first {
-        for (r, acc_r) in acc.iter_mut().enumerate() {
-            for (h, a) in acc_r.iter_mut().enumerate() {
-                if let Some((c, valid)) = halves(h) {
-                    *a = load_partial(out.as_ptr().add((r0 + r) * n + c), valid);
-                }
-            }
-        }
-    }
+    let at = (r0, w.out_dim(), p * PANEL);
+    let acc = match block.first {
+        true => [[_mm256_setzero_ps(); HALVES]; R],
+        false => load_out::<R>(out, at),
+    };
     let panel = w.panel(p).as_ptr().add(block.k0);
     let acc = accumulate::<R>(acc, xf, block.kn, panel, block.prefetch);
-    for h in 0..HALVES {
-        let Some((c, valid)) = halves(h) else { break };
-        let b = match (block.last, bias) {
-            (true, Some(b)) => load_partial(b.as_ptr().add(c), valid),
-            _ => _mm256_setzero_ps(),
-        };
-        for (r, acc_r) in acc.iter().enumerate() {
-            let dst = out.as_mut_ptr().add((r0 + r) * n + c);
-            store_partial(dst, _mm256_add_ps(acc_r[h], b), valid);
-        }
-    }
+    store_out(&acc, out, at, bias.filter(|_| block.last));
 }
 
 /// One tile of `swiglu` over one block: rows `r0..r0+R` (widened in `xf`) against gate
@@ -176,30 +160,22 @@ unsafe fn swiglu_tile<const R: usize>(
     let (gate, up) = w.panels(p);
     let mut sums = [[[_mm256_setzero_ps(); HALVES]; R]; 2];
     for (which, lanes) in [gate, up].into_iter().enumerate() {
-        let mut acc = [[_mm256_setzero_ps(); HALVES]; R];
-        if !block.first {
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                let row = partial[r0 - s0 + r]
-                    .as_ptr()
-                    .add((2 * slot + which) * PANEL);
-                for (h, a) in acc_r.iter_mut().enumerate() {
-                    *a = _mm256_loadu_ps(row.add(8 * h));
-                }
-            }
-        }
+        // Row `r0 - s0` of the partial sums, this slot's gate or up half.
+        let stride = 2 * PANEL * G_SWIGLU;
+        let row0 = partial
+            .as_mut_ptr()
+            .cast::<f32>()
+            .add((r0 - s0) * stride + (2 * slot + which) * PANEL);
+        let acc = match block.first {
+            true => [[_mm256_setzero_ps(); HALVES]; R],
+            false => load_rows::<R>(row0, stride),
+        };
         let panel = lanes.as_ptr().add(block.k0);
         let acc = accumulate::<R>(acc, xf, block.kn, panel, block.prefetch);
         if block.last {
             sums[which] = acc;
         } else {
-            for (r, acc_r) in acc.iter().enumerate() {
-                let row = partial[r0 - s0 + r]
-                    .as_mut_ptr()
-                    .add((2 * slot + which) * PANEL);
-                for (h, a) in acc_r.iter().enumerate() {
-                    _mm256_storeu_ps(row.add(8 * h), *a);
-                }
-            }
+            store_rows(&acc, row0, stride);
         }
     }
     if !block.last {
