@@ -135,12 +135,18 @@ def main():
     # bytes every expert call must read (H x d activations stay in cache).
     s0 = docs[0]["settings"]
     d, de = s0.get("hidden_dim"), s0.get("expert_dim")
+    # And the arithmetic: 2 flops per multiply-add of gate, up and down, against the f32
+    # FMA peak `failpatch bench` measured on one core (times the threads).
+    peak = docs[0].get("machine", {}).get("fma_peak_gflops")
+    flops = 2 * s0.get("rows", 50) * 3 * d * de if d and de else None
     bw = [r for r in rows if r.get("engine") == "failpatch" and r.get("scenario") in names and not r.get("load")]
     if d and de and bw:
-        # And the arithmetic: 2 flops per multiply-add of gate, up and down, against the
-        # f32 FMA peak `failpatch bench` measured on one core (times the threads).
-        peak = docs[0].get("machine", {}).get("fma_peak_gflops")
-        flops = 2 * s0.get("rows", 50) * 3 * d * de
+        def stream_row(label, r, bytes_per_weight, f32_units=True):
+            size = 3 * d * de * bytes_per_weight
+            rate = flops / (r["p50_us"] * 1e-6) / 1e9
+            share = f"{100 * rate / (peak * r['threads']):.0f} %" if peak and f32_units else "-"
+            return (f"| {label}, {r['threads']} thread(s) | {size / 1e6:.2f} MB | "
+                    f"{size / (r['p50_us'] * 1e-6) / 1e9:.1f} | {rate:.1f} | {share} |")
         out += ["Weight stream and arithmetic of the expert rows (bytes of gate + up + down per call / p50; "
                 f"{flops / 1e6:.1f} MFLOP per call / p50"
                 + (f", against the measured f32 FMA peak of {peak:.1f} GFLOP/s per core" if peak else "")
@@ -148,21 +154,13 @@ def main():
         out.append("| row | weights per call | GB/s at p50 | GFLOP/s at p50 | share of the FMA peak |")
         out.append("|---|---|---|---|---|")
         for r in bw:
-            size = 3 * d * de * {"patch-expert": 4, "patch-expert-bf16": 2}.get(r["scenario"], 1)
-            rate = flops / (r["p50_us"] * 1e-6) / 1e9
+            width = {"patch-expert": 4, "patch-expert-bf16": 2}.get(r["scenario"], 1)
             # int8 sums in integer units: the f32 FMA peak does not bound it.
-            f32_units = r["scenario"] != "patch-expert-int8"
-            share = f"{100 * rate / (peak * r['threads']):.0f} %" if peak and f32_units else "-"
-            out.append(f"| {names[r['scenario']]}, {r['threads']} thread(s) | {size / 1e6:.2f} MB | "
-                       f"{size / (r['p50_us'] * 1e-6) / 1e9:.1f} | {rate:.1f} | {share} |")
+            out.append(stream_row(names[r["scenario"]], r, width, r["scenario"] != "patch-expert-int8"))
         # The peer's f32 expert rows on the same scale.
         for r in rows:
             if r.get("scenario") == "ort-top1" and r.get("route") and expert and r.get("route") == expert.get("route"):
-                size = 3 * d * de * 4
-                rate = flops / (r["p50_us"] * 1e-6) / 1e9
-                share = f"{100 * rate / (peak * r['threads']):.0f} %" if peak else "-"
-                out.append(f"| ONNX Runtime f32 expert, {r['threads']} thread(s) | {size / 1e6:.2f} MB | "
-                           f"{size / (r['p50_us'] * 1e-6) / 1e9:.1f} | {rate:.1f} | {share} |")
+                out.append(stream_row("ONNX Runtime f32 expert", r, 4))
         out.append("")
     # The optional PyTorch bf16 peer (benches/torch_peer/torch_bf16_peer.py, written next
     # to the runs by benchmarks.sh when TORCH_PYTHON names a Python with torch).
@@ -249,10 +247,9 @@ def main():
     out.append("")
     # What the FMA peak allows: an expert step can take no less than its flops at the
     # peak, whatever the kernel (the f32 and bf16 targets above assume AMX or memory speed).
-    peak = docs[0].get("machine", {}).get("fma_peak_gflops")
     ort1 = expert and find(rows, scenario="ort-top1", route=expert.get("route"), threads=1)
-    if peak and d and de and ort1:
-        floor_us = 2 * s0.get("rows", 50) * 3 * d * de / (peak * 1e3)
+    if peak and flops and ort1:
+        floor_us = flops / (peak * 1e3)
         out += [f"At this core's measured f32 FMA peak ({peak:.1f} GFLOP/s) an f32 or AVX2-bf16 expert step "
                 f"takes at least {fmt_us(floor_us)} on one thread: at most {ratio(ort1['p50_us'], floor_us)} "
                 "faster than ONNX Runtime's one-thread p50 in this run.", ""]
