@@ -132,6 +132,11 @@ enum fp_status {
    * capability or limit, e.g. CAP_SYS_NICE for SCHED_FIFO).
    */
   FP_STATUS_PERMISSION = 11,
+  /**
+   * The handle is in use by another thread (a handle serves one thread at a time), or
+   * the shared-memory service is already served by another sidecar.
+   */
+  FP_STATUS_BUSY = 12,
 };
 
 /**
@@ -201,7 +206,9 @@ enum fp_backend {
 };
 
 /**
- * A replanning controller (one thread ticks it).
+ * A replanning controller: one thread ticks it (a second thread that ticks at the same
+ * time gets `FP_STATUS_BUSY`), any thread may push observations meanwhile (e.g. the one
+ * that reads the cameras) and read its stats.
  */
 struct fp_controller;
 
@@ -211,7 +218,8 @@ struct fp_controller;
 struct fp_patcher;
 
 /**
- * A loaded frozen policy with its backend (one thread at a time).
+ * A loaded frozen policy with its backend (one thread at a time: a call made while
+ * another thread is inside it returns `FP_STATUS_BUSY`).
  */
 struct fp_policy;
 
@@ -231,7 +239,8 @@ struct fp_reb;
 struct fp_shm_chunk_subscriber;
 
 /**
- * A client of a patch sidecar's service (contract 3; one thread at a time).
+ * A client of a patch sidecar's service (contract 3; one thread at a time: a call made
+ * while another thread is inside it returns `FP_STATUS_BUSY`).
  */
 struct fp_shm_client;
 
@@ -447,6 +456,11 @@ struct fp_controller_stats {
    * lead * tick period - inference p99.9, in nanoseconds (negative: misses expected).
    */
   int64_t margin_ns;
+  /**
+   * The status of the last failed inference (`FP_STATUS_OK` before any failure);
+   * `fp_controller_take_inference_error` gives its message.
+   */
+  enum fp_status last_error;
 };
 
 /**
@@ -673,8 +687,10 @@ enum fp_status fp_controller_new(const char *policy_dir,
 void fp_controller_free(struct fp_controller *controller);
 
 /**
- * Pushes the latest observation (copied; used by the next inference). On any error
- * nothing is pushed: the previous observation stays the one the next inference uses.
+ * Pushes the latest observation (copied; the next tick sends it to the inference
+ * thread). On any error nothing is pushed: the previous observation stays the one the
+ * next inference uses. Safe to call from any thread while another ticks (pushes from
+ * several threads at once are safe too: the last one to finish is the newest).
  */
 enum fp_status fp_controller_push_observation(struct fp_controller *controller,
                                               const struct fp_tensor *inputs,
@@ -684,6 +700,8 @@ enum fp_status fp_controller_push_observation(struct fp_controller *controller,
  * Pushes the latest observation from raw inputs (the builder's frames, state and task
  * through the policy's preprocessing stage; tokenisation allocates). On any error
  * nothing is pushed and the previous observation stays the one the next inference uses.
+ * Safe to call from any thread while another ticks (`raw` itself belongs to the calling
+ * thread).
  */
 enum fp_status fp_controller_push_raw_observation(struct fp_controller *controller,
                                                   struct fp_raw_observation *raw);
@@ -691,7 +709,11 @@ enum fp_status fp_controller_push_raw_observation(struct fp_controller *controll
 /**
  * The next action (`robot_dims` floats into `action_out`); never blocks on inference.
  * `status_out` says whether the action is fresh, held, or not ready (then
- * `action_out` is untouched).
+ * `action_out` is untouched). One thread ticks: a tick while another thread is inside
+ * `fp_controller_tick`, `_wait_ready` or `_take_inference_error` returns
+ * `FP_STATUS_BUSY` and writes nothing. A failed inference does not fail the tick: the
+ * controller keeps executing what it has, counts it in `fp_controller_stats::errors`
+ * and `last_error`, and `fp_controller_take_inference_error` says what failed.
  */
 enum fp_status fp_controller_tick(struct fp_controller *controller,
                                   float *action_out,
@@ -709,7 +731,16 @@ enum fp_status fp_controller_tick(struct fp_controller *controller,
 enum fp_status fp_controller_wait_ready(struct fp_controller *controller, uint64_t timeout_ns);
 
 /**
- * The controller's counters (the fields `out->struct_size` covers).
+ * The last inference failure since the previous call: `FP_STATUS_OK` when none failed;
+ * otherwise that failure's status, with its message in `fp_last_error()` (e.g. a token
+ * id outside the vocabulary). Call it from the ticking thread, e.g. when
+ * `fp_controller_stats::errors` grew.
+ */
+enum fp_status fp_controller_take_inference_error(struct fp_controller *controller);
+
+/**
+ * The controller's counters as of the last tick (the fields `out->struct_size`
+ * covers). Safe to call from any thread while another ticks.
  */
 enum fp_status fp_controller_stats(const struct fp_controller *controller,
                                    struct fp_controller_stats *out);

@@ -94,6 +94,7 @@ inline const char *status_name(fp_status code) noexcept {
     case FP_STATUS_PANIC: return "FP_STATUS_PANIC";
     case FP_STATUS_UNAVAILABLE: return "FP_STATUS_UNAVAILABLE";
     case FP_STATUS_PERMISSION: return "FP_STATUS_PERMISSION";
+    case FP_STATUS_BUSY: return "FP_STATUS_BUSY";
   }
   return "FP_STATUS_(unknown)";
 }

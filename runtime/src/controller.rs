@@ -20,9 +20,15 @@ use crate::policy::{Chunk, Noise, Observation, Policy};
 use crate::reb::{Patcher, MAX_ROUTES};
 use crate::rt::{RtError, ThreadPlacement};
 use crate::shm::{routes_field, ChunkPublisher, PublishedChunk, ShmError};
+use std::sync::atomic::{AtomicPtr, Ordering};
 use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError, TryLockError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+/// Room for observation buffers returned while a push held the pool's lock (beyond it a
+/// tick waits for the lock: a push holds it only to move one buffer).
+const RETURNED_CAPACITY: usize = 16;
 
 /// Options of a [`Controller`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -108,6 +114,8 @@ pub struct ControllerStats {
     pub last_routes: [u8; MAX_ROUTES],
     /// Number of valid entries in `last_routes`.
     pub last_routes_len: usize,
+    /// The status of the last failed inference (None before any failure).
+    pub last_error: Option<crate::status::fp_status>,
 }
 
 /// Why a controller could not be created or fed.
@@ -146,7 +154,7 @@ enum StartError {
 }
 
 struct Request {
-    observation: Observation,
+    observation: Box<Observation>,
     seed: u64,
     /// CLOCK_MONOTONIC ns when the observation was handed to the worker.
     t_obs_ns: u64,
@@ -161,11 +169,11 @@ struct PublishSettings {
 }
 
 struct Reply {
-    observation: Observation,
+    observation: Box<Observation>,
     /// The chunk's buffers (returned through `recycle` once switched to).
     chunk: Chunk,
     /// Why the inference failed (the chunk's contents are then meaningless).
-    error: Option<String>,
+    error: Option<InferenceError>,
     latency: Duration,
 }
 
@@ -251,17 +259,194 @@ pub struct Controller {
     /// An inference request is outstanding (sent, its chunk not yet switched to).
     requested: bool,
     miss_counted: bool,
-    /// The newest observation, waiting to be sent.
-    latest: Option<Observation>,
-    /// Observation buffers not in use.
-    free: Vec<Observation>,
+    /// Where pushes (from any thread, [`ObservationPusher`]) leave the newest observation.
+    inbox: Arc<Inbox>,
+    /// Observation buffers the worker gave back while a push held the pool's lock; they
+    /// go to the pool at the next tick that finds it free (capacity reserved: no
+    /// allocation in `tick`).
+    #[allow(clippy::vec_box)] // boxes: they pass through the inbox's atomic slot as is
+    returned: Vec<Box<Observation>>,
+    /// The last inference failure not yet taken ([`Controller::take_inference_error`]).
+    last_error: Option<InferenceError>,
     to_worker: Option<SyncSender<Request>>,
     from_worker: Receiver<Reply>,
     /// Chunk buffers returned to the worker for reuse.
     recycle: SyncSender<Chunk>,
     stats: ControllerStats,
     worker: Option<JoinHandle<()>>,
+}
+
+/// A failed inference, as the controller reports it (it keeps executing what it has).
+#[derive(Clone, Debug, PartialEq)]
+pub struct InferenceError {
+    /// The C ABI / wire status of the failure.
+    pub status: crate::status::fp_status,
+    /// What failed, one line.
+    pub message: String,
+}
+
+/// The hand-off between pushes and ticks: the newest observation in an atomic slot (a
+/// push swaps its filled buffer in, a tick swaps it out: neither ever waits on the
+/// other) and a pool of free observation buffers behind a lock that pushes take and that
+/// a tick only ever tries.
+struct Inbox {
+    /// Zeros with every mask valid, shaped like the manifest's observation.
     template: Observation,
+    /// The newest observation, waiting to be sent: null, or a `Box<Observation>` this
+    /// slot owns (from `Box::into_raw`).
+    latest: AtomicPtr<Observation>,
+    /// Observation buffers not in use.
+    #[allow(clippy::vec_box)] // boxes: they pass through `latest` as is, never reallocated
+    free: Mutex<Vec<Box<Observation>>>,
+}
+
+#[allow(clippy::vec_box)] // see `Inbox::free`
+impl Inbox {
+    fn new(template: Observation) -> Self {
+        let mut pool = Vec::with_capacity(8);
+        pool.extend((0..3).map(|_| Box::new(template.clone())));
+        Inbox {
+            template,
+            latest: AtomicPtr::new(std::ptr::null_mut()),
+            free: Mutex::new(pool),
+        }
+    }
+
+    fn pool(&self) -> MutexGuard<'_, Vec<Box<Observation>>> {
+        // The pool is only ever pushed to and popped from under the lock: a poisoned
+        // lock still holds a valid Vec.
+        self.free.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn try_pool(&self) -> Option<MutexGuard<'_, Vec<Box<Observation>>>> {
+        match self.free.try_lock() {
+            Ok(g) => Some(g),
+            Err(TryLockError::Poisoned(p)) => Some(p.into_inner()),
+            Err(TryLockError::WouldBlock) => None,
+        }
+    }
+
+    /// Takes the newest observation, if one is waiting (lock-free).
+    fn take_latest(&self) -> Option<Box<Observation>> {
+        let p = self.latest.swap(std::ptr::null_mut(), Ordering::AcqRel);
+        // SAFETY: a non-null slot value came from `Box::into_raw` and the swap made this
+        // call its only owner.
+        (!p.is_null()).then(|| unsafe { Box::from_raw(p) })
+    }
+
+    /// Makes `observation` the newest one; returns the one it replaced (lock-free).
+    fn put_latest(&self, observation: Box<Observation>) -> Option<Box<Observation>> {
+        let p = self
+            .latest
+            .swap(Box::into_raw(observation), Ordering::AcqRel);
+        // SAFETY: as in `take_latest`.
+        (!p.is_null()).then(|| unsafe { Box::from_raw(p) })
+    }
+
+    /// Puts back an observation that could not be sent, unless a newer push landed
+    /// meanwhile (then the older one is returned, for the pool).
+    fn restore_latest(&self, observation: Box<Observation>) -> Option<Box<Observation>> {
+        let p = Box::into_raw(observation);
+        match self.latest.compare_exchange(
+            std::ptr::null_mut(),
+            p,
+            Ordering::AcqRel,
+            Ordering::Acquire,
+        ) {
+            Ok(_) => None,
+            // SAFETY: `p` came from `Box::into_raw` just above and was not stored.
+            Err(_) => Some(unsafe { Box::from_raw(p) }),
+        }
+    }
+
+    /// How `observation` departs from the manifest's template, if it does.
+    fn mismatch(&self, observation: &Observation) -> Option<String> {
+        let (got, want) = (&observation.tensors, &self.template.tensors);
+        if got.len() != want.len() {
+            return Some(format!(
+                "{} tensors, the manifest has {}",
+                got.len(),
+                want.len()
+            ));
+        }
+        got.iter().zip(want).find_map(|(t, tmpl)| {
+            let same = t.name == tmpl.name
+                && t.shape == tmpl.shape
+                && t.data.dtype() == tmpl.data.dtype()
+                && t.data.len() == tmpl.data.len();
+            (!same).then(|| format!("tensor `{}` does not match the manifest", tmpl.name))
+        })
+    }
+
+    /// Fills a pooled buffer (no lock held) and makes it the newest observation.
+    fn push<E>(
+        &self,
+        fill: impl FnOnce(&mut Observation) -> Result<(), E>,
+    ) -> Result<(), PushError<E>> {
+        let pooled = self.pool().pop();
+        let mut buffer = pooled.unwrap_or_else(|| Box::new(self.template.clone()));
+        if let Err(e) = fill(&mut buffer) {
+            self.recycle(buffer);
+            return Err(PushError::Fill(e));
+        }
+        if let Some(what) = self.mismatch(&buffer) {
+            self.recycle(buffer);
+            return Err(PushError::Observation(ControllerError::Observation(what)));
+        }
+        if let Some(previous) = self.put_latest(buffer) {
+            self.pool().push(previous);
+        }
+        Ok(())
+    }
+
+    /// Returns a refused buffer to the pool in the manifest's shape (a Rust `fill` may
+    /// have replaced or resized its tensors).
+    fn recycle(&self, mut buffer: Box<Observation>) {
+        if self.mismatch(&buffer).is_some() {
+            (*buffer).clone_from(&self.template);
+        }
+        self.pool().push(buffer);
+    }
+}
+
+impl Drop for Inbox {
+    fn drop(&mut self) {
+        drop(self.take_latest());
+    }
+}
+
+/// Pushes observations into a [`Controller`] from any thread (e.g. the one that reads
+/// the cameras) while another thread ticks it: cheap to clone, `Send + Sync`. A push
+/// fills a pooled buffer without holding any lock the tick waits on; the next inference
+/// uses the newest observation pushed.
+#[derive(Clone)]
+pub struct ObservationPusher {
+    inbox: Arc<Inbox>,
+}
+
+impl ObservationPusher {
+    /// An observation buffer shaped like the manifest's.
+    pub fn observation_template(&self) -> &Observation {
+        &self.inbox.template
+    }
+
+    /// As [`Controller::try_push_observation`]; the next tick (or
+    /// [`Controller::wait_ready`]) sends it to the worker.
+    pub fn try_push_observation<E>(
+        &self,
+        fill: impl FnOnce(&mut Observation) -> Result<(), E>,
+    ) -> Result<(), PushError<E>> {
+        self.inbox.push(fill)
+    }
+
+    /// As [`Controller::push_raw_observation`].
+    pub fn push_raw_observation(
+        &self,
+        pre: &mut crate::preprocess::Preprocessor,
+        raw: &crate::preprocess::RawObservation<'_>,
+    ) -> Result<(), PushError<crate::preprocess::PreprocessError>> {
+        self.inbox.push(|o| pre.fill(raw, o))
+    }
 }
 
 impl Controller {
@@ -389,12 +574,9 @@ impl Controller {
             last_action: vec![0.0; robot_dims],
             requested: false,
             miss_counted: false,
-            latest: None,
-            free: {
-                let mut pool = Vec::with_capacity(8);
-                pool.extend([template.clone(), template.clone(), template.clone()]);
-                pool
-            },
+            inbox: Arc::new(Inbox::new(template)),
+            returned: Vec::with_capacity(RETURNED_CAPACITY),
+            last_error: None,
             to_worker: Some(to_worker),
             from_worker,
             recycle,
@@ -403,7 +585,6 @@ impl Controller {
                 ..ControllerStats::default()
             },
             worker: Some(worker),
-            template,
         })
     }
 
@@ -422,7 +603,20 @@ impl Controller {
 
     /// An observation buffer shaped like the manifest's, to fill and push.
     pub fn observation_template(&self) -> &Observation {
-        &self.template
+        &self.inbox.template
+    }
+
+    /// A handle that pushes observations from another thread while this one ticks.
+    pub fn pusher(&self) -> ObservationPusher {
+        ObservationPusher {
+            inbox: Arc::clone(&self.inbox),
+        }
+    }
+
+    /// The last inference failure since the previous call, if any (each failure is also
+    /// counted in [`ControllerStats::errors`] and logged).
+    pub fn take_inference_error(&mut self) -> Option<InferenceError> {
+        self.last_error.take()
     }
 
     /// Makes `fill` write the newest observation into a pooled buffer (no allocation
@@ -449,18 +643,7 @@ impl Controller {
         &mut self,
         fill: impl FnOnce(&mut Observation) -> Result<(), E>,
     ) -> Result<(), PushError<E>> {
-        let mut buffer = self.free.pop().unwrap_or_else(|| self.template.clone());
-        if let Err(e) = fill(&mut buffer) {
-            self.recycle_observation(buffer);
-            return Err(PushError::Fill(e));
-        }
-        if let Some(what) = self.mismatch(&buffer) {
-            self.recycle_observation(buffer);
-            return Err(PushError::Observation(ControllerError::Observation(what)));
-        }
-        if let Some(previous) = self.latest.replace(buffer) {
-            self.free.push(previous);
-        }
+        self.inbox.push(fill)?;
         if !self.has_current && !self.requested {
             self.request();
         }
@@ -478,37 +661,13 @@ impl Controller {
         self.try_push_observation(|o| pre.fill(raw, o))
     }
 
-    /// How `observation` departs from the manifest's template, if it does.
-    fn mismatch(&self, observation: &Observation) -> Option<String> {
-        let (got, want) = (&observation.tensors, &self.template.tensors);
-        if got.len() != want.len() {
-            return Some(format!(
-                "{} tensors, the manifest has {}",
-                got.len(),
-                want.len()
-            ));
-        }
-        got.iter().zip(want).find_map(|(t, tmpl)| {
-            let same = t.name == tmpl.name
-                && t.shape == tmpl.shape
-                && t.data.dtype() == tmpl.data.dtype()
-                && t.data.len() == tmpl.data.len();
-            (!same).then(|| format!("tensor `{}` does not match the manifest", tmpl.name))
-        })
-    }
-
-    /// Returns a refused buffer to the pool in the manifest's shape (a Rust `fill` may
-    /// have replaced or resized its tensors).
-    fn recycle_observation(&mut self, mut buffer: Observation) {
-        if self.mismatch(&buffer).is_some() {
-            buffer.clone_from(&self.template);
-        }
-        self.free.push(buffer);
-    }
-
-    /// Sends the latest observation to the worker, if it is idle.
+    /// Sends the latest observation to the worker, if it is idle. Lock-free: it never
+    /// waits on a push.
     fn request(&mut self) {
-        let (Some(observation), Some(tx)) = (self.latest.take(), self.to_worker.as_ref()) else {
+        let Some(tx) = self.to_worker.as_ref() else {
+            return;
+        };
+        let Some(observation) = self.inbox.take_latest() else {
             return;
         };
         let seed = self
@@ -522,8 +681,28 @@ impl Controller {
         }) {
             Ok(()) => self.requested = true,
             Err(TrySendError::Full(r)) | Err(TrySendError::Disconnected(r)) => {
-                self.latest = Some(r.observation)
+                // A newer push may have landed meanwhile: the newest stays.
+                if let Some(older) = self.inbox.restore_latest(r.observation) {
+                    self.give_back(older);
+                }
             }
+        }
+    }
+
+    /// Gives an observation buffer back to the pool, or keeps it for a later tick when a
+    /// push holds the pool's lock (a tick does not wait on a push while it has room).
+    fn give_back(&mut self, observation: Box<Observation>) {
+        let pool = if self.returned.len() < RETURNED_CAPACITY {
+            self.inbox.try_pool()
+        } else {
+            Some(self.inbox.pool())
+        };
+        match pool {
+            Some(mut free) => {
+                free.append(&mut self.returned);
+                free.push(observation);
+            }
+            None => self.returned.push(observation),
         }
     }
 
@@ -535,8 +714,13 @@ impl Controller {
     /// nothing requested and no actions left. The control loop itself never calls this:
     /// `tick` does not wait.
     pub fn wait_ready(&mut self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
         if self.pending.is_some() {
             return true;
+        }
+        if !self.requested && !self.has_current {
+            // An observation pushed from another thread has not been sent yet.
+            self.request();
         }
         if !self.requested {
             // Nothing in flight: ready when the current chunk has actions left.
@@ -544,6 +728,12 @@ impl Controller {
         }
         match self.from_worker.recv_timeout(timeout) {
             Ok(reply) => match self.accept(reply) {
+                // A chunk that arrived after the timeout is kept (the next tick switches
+                // to it) but the wait reports what it promised: not ready in time.
+                Some(chunk) if Instant::now() > deadline => {
+                    self.pending = Some(chunk);
+                    false
+                }
                 Some(chunk) => {
                     if self.has_current {
                         self.pending = Some(chunk);
@@ -560,13 +750,31 @@ impl Controller {
 
     /// Takes a finished chunk from the worker, if one is there.
     fn receive(&mut self) -> Option<Chunk> {
-        let reply = self.from_worker.try_recv().ok()?;
-        self.accept(reply)
+        match self.from_worker.try_recv() {
+            Ok(reply) => self.accept(reply),
+            Err(mpsc::TryRecvError::Empty) => None,
+            Err(mpsc::TryRecvError::Disconnected) => {
+                if self.requested {
+                    // The worker is gone (it cannot be while the controller lives, short
+                    // of a panic outside the inference): say so once, never wait on it.
+                    self.requested = false;
+                    self.to_worker = None;
+                    self.stats.errors += 1;
+                    let status = crate::status::fp_status::FP_STATUS_PANIC;
+                    self.stats.last_error = Some(status);
+                    self.last_error = Some(InferenceError {
+                        status,
+                        message: "the inference thread ended".into(),
+                    });
+                }
+                None
+            }
+        }
     }
 
     /// Books a worker's reply: latency, lead, routes; the chunk unless it failed.
     fn accept(&mut self, reply: Reply) -> Option<Chunk> {
-        self.free.push(reply.observation);
+        self.give_back(reply.observation);
         self.stats.worst_inference = self.stats.worst_inference.max(reply.latency);
         if reply.error.is_none() {
             // Only chunks that arrived say how long a chunk takes (a fast failure would
@@ -575,9 +783,11 @@ impl Controller {
             self.stats.inference_p999 = self.latencies.quantile(0.999);
             self.update_lead();
         }
-        if reply.error.is_some() {
+        if let Some(error) = reply.error {
             // Keep executing what we have; the next tick may request again.
             self.stats.errors += 1;
+            self.stats.last_error = Some(error.status);
+            self.last_error = Some(error);
             self.requested = false;
             let _ = self.recycle.try_send(reply.chunk);
             return None;
@@ -670,6 +880,10 @@ impl Controller {
             }
         }
         if !self.has_current {
+            // Observations pushed from another thread are sent from here.
+            if !self.requested {
+                self.request();
+            }
             return TickStatus::NotReady;
         }
         // Start the next inference `lead` ticks before the boundary.
@@ -725,12 +939,33 @@ fn worker_loop(
             .take()
             .or_else(|| recycled.try_recv().ok())
             .unwrap_or_else(|| Chunk::for_manifest(policy.manifest()));
-        let result = policy.infer_into(
-            &observation,
-            Noise::Seed(seed),
-            patcher.as_mut(),
-            &mut chunk,
-        );
+        // A panic inside the backend (a bug, in tract or ours) fails this inference, not
+        // the worker: the next observation is served as usual.
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            policy.infer_into(
+                &observation,
+                Noise::Seed(seed),
+                patcher.as_mut(),
+                &mut chunk,
+            )
+        }));
+        let result = match result {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(InferenceError {
+                status: crate::status::policy_status(&e),
+                message: e.to_string(),
+            }),
+            Err(panic) => Err(InferenceError {
+                status: crate::status::fp_status::FP_STATUS_PANIC,
+                message: format!(
+                    "the inference panicked (a bug: please report it): {}",
+                    panic_message(&*panic)
+                ),
+            }),
+        };
+        if let Err(e) = &result {
+            tracing::warn!("inference of chunk {chunk_index} failed: {}", e.message);
+        }
         if result.is_ok() {
             if let Some(publisher) = publisher.as_mut() {
                 let meta = PublishedChunk {
@@ -750,7 +985,7 @@ fn worker_loop(
         let reply = Reply {
             observation,
             chunk,
-            error: result.err().map(|e| e.to_string()),
+            error: result.err(),
             latency: began.elapsed(),
         };
         if replies.send(reply).is_err() {
@@ -760,4 +995,13 @@ fn worker_loop(
             spare = recycled.try_recv().ok();
         }
     }
+}
+
+/// The text of a panic's payload (a `&str` or `String` message), or a placeholder.
+pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
+    payload
+        .downcast_ref::<&str>()
+        .copied()
+        .or_else(|| payload.downcast_ref::<String>().map(String::as_str))
+        .unwrap_or("(no message)")
 }

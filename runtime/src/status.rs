@@ -37,6 +37,9 @@ pub enum fp_status {
     /// The OS refused a real-time setting for lack of privilege (the message names the
     /// capability or limit, e.g. CAP_SYS_NICE for SCHED_FIFO).
     FP_STATUS_PERMISSION = 11,
+    /// The handle is in use by another thread (a handle serves one thread at a time), or
+    /// the shared-memory service is already served by another sidecar.
+    FP_STATUS_BUSY = 12,
 }
 
 impl fp_status {
@@ -57,6 +60,7 @@ impl fp_status {
             FP_STATUS_PANIC,
             FP_STATUS_UNAVAILABLE,
             FP_STATUS_PERMISSION,
+            FP_STATUS_BUSY,
         ]
         .into_iter()
         .find(|s| *s as i32 == code)
@@ -75,11 +79,12 @@ pub(crate) fn load_status(e: &LoadError) -> fp_status {
     }
 }
 
-pub(crate) fn patch_status(e: &PatchError) -> fp_status {
+/// The status of a patch error.
+pub fn patch_status(e: &PatchError) -> fp_status {
     match e {
-        PatchError::NonFiniteHidden { .. } | PatchError::HiddenOverflow => {
-            fp_status::FP_STATUS_NON_FINITE
-        }
+        PatchError::NonFiniteHidden { .. }
+        | PatchError::HiddenOverflow
+        | PatchError::NonFiniteOutput { .. } => fp_status::FP_STATUS_NON_FINITE,
         PatchError::NoActionProjection | PatchError::RowsOutOfRange { .. } => {
             fp_status::FP_STATUS_INVALID_ARGUMENT
         }
@@ -87,7 +92,8 @@ pub(crate) fn patch_status(e: &PatchError) -> fp_status {
     }
 }
 
-pub(crate) fn policy_status(e: &PolicyError) -> fp_status {
+/// The status of a policy error.
+pub fn policy_status(e: &PolicyError) -> fp_status {
     use crate::backend::BackendError;
     use crate::policy::graph::GraphError;
     use crate::policy::{ManifestError, ObservationError};

@@ -3,17 +3,20 @@
 use super::observation::fp_raw_observation;
 use super::policy::{load_policy, read_inputs};
 use super::reb::patcher_options;
+use super::Exclusive;
 use super::{
     c_str, checked, fail, fp_backend, fp_patcher_options, fp_reb, fp_status, fp_tensor,
     free_handle, give, need, need_mut, opt_c_str, read_sized, versioned, write_sized,
 };
 use crate::controller::{
-    Controller, ControllerError, ControllerOptions, Lead, PushError, TickStatus,
+    Controller, ControllerError, ControllerOptions, ControllerStats, Lead, ObservationPusher,
+    PushError, TickStatus,
 };
 use crate::rt::ThreadPlacement;
 use crate::status::policy_status;
 use std::ffi::c_char;
 use std::mem::{offset_of, size_of};
+use std::sync::{Mutex, PoisonError};
 
 /// `fp_controller_options::lead`: let the controller choose the lead from the measured
 /// inference p99.9 and tick period (`fp_controller_stats::lead` and `margin_ns` report it).
@@ -80,7 +83,7 @@ pub enum fp_tick_status {
 /// Controller counters. Set `struct_size` to `sizeof(fp_controller_stats)` before
 /// `fp_controller_stats()`; a smaller (older) size gets the fields it covers.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug)]
 pub struct fp_controller_stats {
     /// `sizeof(fp_controller_stats)` as the caller was compiled (set by the caller).
     pub struct_size: usize,
@@ -110,15 +113,35 @@ pub struct fp_controller_stats {
     pub tick_period_ns: u64,
     /// lead * tick period - inference p99.9, in nanoseconds (negative: misses expected).
     pub margin_ns: i64,
+    /// The status of the last failed inference (`FP_STATUS_OK` before any failure);
+    /// `fp_controller_take_inference_error` gives its message.
+    pub last_error: fp_status,
 }
 versioned!(fp_controller_stats);
 
 /// The first versioned `fp_controller_stats`: the fields up to `last_routes_len`.
 const CONTROLLER_STATS_MIN: usize = offset_of!(fp_controller_stats, inference_p999_ns);
 
-/// A replanning controller (one thread ticks it).
+/// A replanning controller: one thread ticks it (a second thread that ticks at the same
+/// time gets `FP_STATUS_BUSY`), any thread may push observations meanwhile (e.g. the one
+/// that reads the cameras) and read its stats.
 pub struct fp_controller {
-    controller: Controller,
+    /// The tick side.
+    controller: Exclusive<Controller>,
+    /// The push side: safe to use concurrently with ticks.
+    pusher: ObservationPusher,
+    /// The counters as of the last tick (or wait), for readers on any thread.
+    stats: Mutex<ControllerStats>,
+}
+
+impl fp_controller {
+    /// Publishes the tick side's counters for `fp_controller_stats`; never waits (a
+    /// reader holding the lock makes this tick skip it; the next one publishes).
+    fn publish_stats(&self, controller: &Controller) {
+        if let Ok(mut stats) = self.stats.try_lock() {
+            *stats = controller.stats();
+        }
+    }
 }
 
 /// Default controller options: the manifest's n_exec, lead 5 ticks, no blending, seed 0,
@@ -215,7 +238,16 @@ pub unsafe extern "C" fn fp_controller_new(
                 ControllerError::Thread(_) => fail(fp_status::FP_STATUS_UNAVAILABLE, e),
                 _ => fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e),
             })?;
-        give(out, fp_controller { controller });
+        let pusher = controller.pusher();
+        let stats = Mutex::new(controller.stats());
+        give(
+            out,
+            fp_controller {
+                controller: Exclusive::new(controller),
+                pusher,
+                stats,
+            },
+        );
         Ok(())
     })
 }
@@ -226,8 +258,10 @@ pub unsafe extern "C" fn fp_controller_free(controller: *mut fp_controller) {
     unsafe { free_handle(controller) }
 }
 
-/// Pushes the latest observation (copied; used by the next inference). On any error
-/// nothing is pushed: the previous observation stays the one the next inference uses.
+/// Pushes the latest observation (copied; the next tick sends it to the inference
+/// thread). On any error nothing is pushed: the previous observation stays the one the
+/// next inference uses. Safe to call from any thread while another ticks (pushes from
+/// several threads at once are safe too: the last one to finish is the newest).
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_push_observation(
     controller: *mut fp_controller,
@@ -235,8 +269,8 @@ pub unsafe extern "C" fn fp_controller_push_observation(
     num_inputs: usize,
 ) -> fp_status {
     checked(|| {
-        let c = unsafe { need_mut(controller, "controller") }?;
-        c.controller
+        let c = unsafe { need(controller, "controller") }?;
+        c.pusher
             .try_push_observation(|obs| unsafe { read_inputs(inputs, num_inputs, obs) })
             .map_err(|e| match e {
                 PushError::Fill(status) => status,
@@ -248,22 +282,24 @@ pub unsafe extern "C" fn fp_controller_push_observation(
 /// Pushes the latest observation from raw inputs (the builder's frames, state and task
 /// through the policy's preprocessing stage; tokenisation allocates). On any error
 /// nothing is pushed and the previous observation stays the one the next inference uses.
+/// Safe to call from any thread while another ticks (`raw` itself belongs to the calling
+/// thread).
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_push_raw_observation(
     controller: *mut fp_controller,
     raw: *mut fp_raw_observation,
 ) -> fp_status {
     checked(|| {
-        let c = unsafe { need_mut(controller, "controller") }?;
+        let c = unsafe { need(controller, "controller") }?;
         let r = unsafe { need_mut(raw, "raw") }?;
-        let template = &c.controller.observation_template().tensors;
+        let template = &c.pusher.observation_template().tensors;
         super::observation::fits(
             r,
             template
                 .iter()
                 .map(|t| (t.name.as_str(), t.shape.as_slice(), t.data.dtype())),
         )?;
-        c.controller
+        c.pusher
             .try_push_observation(|obs| r.fill(obs))
             .map_err(|e| match e {
                 PushError::Fill(status) => status,
@@ -274,7 +310,11 @@ pub unsafe extern "C" fn fp_controller_push_raw_observation(
 
 /// The next action (`robot_dims` floats into `action_out`); never blocks on inference.
 /// `status_out` says whether the action is fresh, held, or not ready (then
-/// `action_out` is untouched).
+/// `action_out` is untouched). One thread ticks: a tick while another thread is inside
+/// `fp_controller_tick`, `_wait_ready` or `_take_inference_error` returns
+/// `FP_STATUS_BUSY` and writes nothing. A failed inference does not fail the tick: the
+/// controller keeps executing what it has, counts it in `fp_controller_stats::errors`
+/// and `last_error`, and `fp_controller_take_inference_error` says what failed.
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_tick(
     controller: *mut fp_controller,
@@ -283,7 +323,8 @@ pub unsafe extern "C" fn fp_controller_tick(
     status_out: *mut fp_tick_status,
 ) -> fp_status {
     checked(|| {
-        let c = &mut unsafe { need_mut(controller, "controller") }?.controller;
+        let handle = unsafe { need(controller, "controller") }?;
+        let mut c = handle.controller.enter()?;
         let status_out = unsafe { need_mut(status_out, "status_out") }?;
         if action_out.is_null() {
             return Err(fail(
@@ -306,6 +347,7 @@ pub unsafe extern "C" fn fp_controller_tick(
             TickStatus::NotReady => fp_tick_status::FP_TICK_NOT_READY,
             TickStatus::Held => fp_tick_status::FP_TICK_HELD,
         };
+        handle.publish_stats(&c);
         Ok(())
     })
 }
@@ -322,8 +364,11 @@ pub unsafe extern "C" fn fp_controller_wait_ready(
     timeout_ns: u64,
 ) -> fp_status {
     checked(|| {
-        let c = &mut unsafe { need_mut(controller, "controller") }?.controller;
-        match c.wait_ready(std::time::Duration::from_nanos(timeout_ns)) {
+        let handle = unsafe { need(controller, "controller") }?;
+        let mut c = handle.controller.enter()?;
+        let ready = c.wait_ready(std::time::Duration::from_nanos(timeout_ns));
+        handle.publish_stats(&c);
+        match ready {
             true => Ok(()),
             false => Err(super::fail_static(
                 fp_status::FP_STATUS_TIMEOUT,
@@ -333,7 +378,26 @@ pub unsafe extern "C" fn fp_controller_wait_ready(
     })
 }
 
-/// The controller's counters (the fields `out->struct_size` covers).
+/// The last inference failure since the previous call: `FP_STATUS_OK` when none failed;
+/// otherwise that failure's status, with its message in `fp_last_error()` (e.g. a token
+/// id outside the vocabulary). Call it from the ticking thread, e.g. when
+/// `fp_controller_stats::errors` grew.
+#[no_mangle]
+pub unsafe extern "C" fn fp_controller_take_inference_error(
+    controller: *mut fp_controller,
+) -> fp_status {
+    checked(|| {
+        let handle = unsafe { need(controller, "controller") }?;
+        let mut c = handle.controller.enter()?;
+        match c.take_inference_error() {
+            None => Ok(()),
+            Some(e) => Err(fail(e.status, format!("inference failed: {}", e.message))),
+        }
+    })
+}
+
+/// The controller's counters as of the last tick (the fields `out->struct_size`
+/// covers). Safe to call from any thread while another ticks.
 #[no_mangle]
 pub unsafe extern "C" fn fp_controller_stats(
     controller: *const fp_controller,
@@ -341,7 +405,7 @@ pub unsafe extern "C" fn fp_controller_stats(
 ) -> fp_status {
     checked(|| {
         let c = unsafe { need(controller, "controller") }?;
-        let s = c.controller.stats();
+        let s = *c.stats.lock().unwrap_or_else(PoisonError::into_inner);
         let ns = |d: std::time::Duration| d.as_nanos().min(u64::MAX as u128) as u64;
         let stats = fp_controller_stats {
             struct_size: size_of::<fp_controller_stats>(),
@@ -358,6 +422,7 @@ pub unsafe extern "C" fn fp_controller_stats(
             lead: s.lead,
             tick_period_ns: ns(s.tick_period),
             margin_ns: s.margin_ns,
+            last_error: s.last_error.unwrap_or(fp_status::FP_STATUS_OK),
         };
         unsafe { write_sized(out, stats, CONTROLLER_STATS_MIN, "fp_controller_stats") }
     })

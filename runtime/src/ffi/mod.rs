@@ -9,7 +9,10 @@
 //! writes its outputs only on success. Thread safety: `fp_reb` is immutable and may be
 //! shared between threads; `fp_patcher`, `fp_policy` and `fp_controller` hold scratch
 //! buffers and belong to one thread at a time, and so do the shared-memory handles
-//! `fp_shm_client` and `fp_shm_chunk_subscriber` (iceoryx2 ports).
+//! `fp_shm_client` and `fp_shm_chunk_subscriber` (iceoryx2 ports): a call made while
+//! another thread is inside the same handle returns `FP_STATUS_BUSY` ([`Exclusive`]).
+//! `fp_controller` is the exception built for robot stacks: one thread ticks it while
+//! others push observations and read its stats.
 //!
 //! ABI evolution: option and info structs start with `struct_size`, the size the caller
 //! was compiled with ([`read_sized`], [`write_sized`]); a later library reads and writes
@@ -31,9 +34,10 @@ pub use policy::*;
 pub use reb::*;
 pub use shm::*;
 
-use std::cell::RefCell;
+use std::cell::{RefCell, UnsafeCell};
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The C ABI's version: a program compiled against a header whose `FP_ABI_VERSION`
 /// differs from `fp_abi_version()` must not run against this library. 2 added the
@@ -107,6 +111,61 @@ fn checked(body: impl FnOnce() -> Result<(), fp_status>) -> fp_status {
         Ok(()) => fp_status::FP_STATUS_OK,
         Err(status) => status,
     })
+}
+
+/// A handle's state that one thread at a time may use: a second thread that calls in
+/// while the first is inside gets `FP_STATUS_BUSY` (no wait, no allocation), never a
+/// silently wrong result. One atomic swap per call.
+pub struct Exclusive<T> {
+    in_use: AtomicBool,
+    value: UnsafeCell<T>,
+}
+
+impl<T> Exclusive<T> {
+    fn new(value: T) -> Self {
+        Exclusive {
+            in_use: AtomicBool::new(false),
+            value: UnsafeCell::new(value),
+        }
+    }
+
+    /// The state, for the duration of one call; `FP_STATUS_BUSY` while another thread
+    /// holds it.
+    fn enter(&self) -> Result<ExclusiveGuard<'_, T>, fp_status> {
+        if self.in_use.swap(true, Ordering::Acquire) {
+            return Err(fail_static(
+                fp_status::FP_STATUS_BUSY,
+                c"the handle is in use by another thread: a handle serves one thread at a time",
+            ));
+        }
+        Ok(ExclusiveGuard { cell: self })
+    }
+}
+
+/// Access to an [`Exclusive`]'s state; released when dropped (also by a panic).
+struct ExclusiveGuard<'a, T> {
+    cell: &'a Exclusive<T>,
+}
+
+impl<T> std::ops::Deref for ExclusiveGuard<'_, T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        // SAFETY: `in_use` makes this guard the only access to the value.
+        unsafe { &*self.cell.value.get() }
+    }
+}
+
+impl<T> std::ops::DerefMut for ExclusiveGuard<'_, T> {
+    fn deref_mut(&mut self) -> &mut T {
+        // SAFETY: as in `deref`.
+        unsafe { &mut *self.cell.value.get() }
+    }
+}
+
+impl<T> Drop for ExclusiveGuard<'_, T> {
+    fn drop(&mut self) {
+        self.cell.in_use.store(false, Ordering::Release);
+    }
 }
 
 /// Hands `value` to the C caller as an opaque handle written to `out`.

@@ -3,7 +3,7 @@
 use super::observation::fp_raw_observation;
 use super::{
     c_str, checked, fail, fp_patcher, fp_status, free_handle, give, need, need_mut, read_sized,
-    versioned,
+    versioned, Exclusive,
 };
 use crate::backend::BackendKind;
 use crate::policy::{ElemType, Noise, Observation, Policy, TensorData};
@@ -93,9 +93,10 @@ pub struct fp_policy_dims {
     pub num_inputs: usize,
 }
 
-/// A loaded frozen policy with its backend (one thread at a time).
+/// A loaded frozen policy with its backend (one thread at a time: a call made while
+/// another thread is inside it returns `FP_STATUS_BUSY`).
 pub struct fp_policy {
-    policy: Policy,
+    policy: Exclusive<Policy>,
 }
 
 versioned!(fp_policy_options);
@@ -148,7 +149,12 @@ pub unsafe extern "C" fn fp_policy_load(
         let defaults = fp_policy_options_default();
         let o = unsafe { read_sized(options, defaults, size, "fp_policy_options") }?;
         let policy = load_policy(dir, o.backend, o.plugin)?;
-        give(out, fp_policy { policy });
+        give(
+            out,
+            fp_policy {
+                policy: Exclusive::new(policy),
+            },
+        );
         Ok(())
     })
 }
@@ -166,9 +172,9 @@ pub unsafe extern "C" fn fp_policy_dims(
     out: *mut fp_policy_dims,
 ) -> fp_status {
     checked(|| {
-        let p = unsafe { need(policy, "policy") }?;
+        let p = unsafe { need(policy, "policy") }?.policy.enter()?;
         let out = unsafe { need_mut(out, "out") }?;
-        let m = p.policy.manifest();
+        let m = p.manifest();
         *out = fp_policy_dims {
             horizon: m.horizon,
             action_dim: m.action_dim,
@@ -316,11 +322,11 @@ pub unsafe extern "C" fn fp_policy_infer(
     routes_len: usize,
 ) -> fp_status {
     checked(|| {
-        let p = unsafe { need_mut(policy, "policy") }?;
-        let out = ChunkOut::check(p, actions_out, actions_len, routes_out, routes_len)?;
-        let mut observation = Observation::zeros(&p.policy.manifest().observation);
+        let mut p = unsafe { need(policy, "policy") }?.policy.enter()?;
+        let out = ChunkOut::check(&p, actions_out, actions_len, routes_out, routes_len)?;
+        let mut observation = Observation::zeros(&p.manifest().observation);
         unsafe { read_inputs(inputs, num_inputs, &mut observation) }?;
-        unsafe { run_chunk(p, &observation, noise, noise_len, seed, patcher, out) }
+        unsafe { run_chunk(&mut p, &observation, noise, noise_len, seed, patcher, out) }
     })
 }
 
@@ -341,10 +347,10 @@ pub unsafe extern "C" fn fp_policy_infer_raw(
     routes_len: usize,
 ) -> fp_status {
     checked(|| {
-        let p = unsafe { need_mut(policy, "policy") }?;
+        let mut p = unsafe { need(policy, "policy") }?.policy.enter()?;
         let r = unsafe { need_mut(raw, "raw") }?;
-        let out = ChunkOut::check(p, actions_out, actions_len, routes_out, routes_len)?;
-        let specs = &p.policy.manifest().observation;
+        let out = ChunkOut::check(&p, actions_out, actions_len, routes_out, routes_len)?;
+        let specs = &p.manifest().observation;
         super::observation::fits(
             r,
             specs
@@ -352,7 +358,7 @@ pub unsafe extern "C" fn fp_policy_infer_raw(
                 .map(|s| (s.name.as_str(), s.shape.as_slice(), s.dtype)),
         )?;
         r.fill_scratch()?;
-        unsafe { run_chunk(p, &r.scratch, noise, noise_len, seed, patcher, out) }
+        unsafe { run_chunk(&mut p, &r.scratch, noise, noise_len, seed, patcher, out) }
     })
 }
 
@@ -366,7 +372,7 @@ struct ChunkOut {
 
 impl ChunkOut {
     fn check(
-        p: &fp_policy,
+        p: &Policy,
         actions: *mut f32,
         actions_len: usize,
         routes: *mut u32,
@@ -378,7 +384,7 @@ impl ChunkOut {
                 "`actions_out` is NULL",
             ));
         }
-        let m = p.policy.manifest();
+        let m = p.manifest();
         let (want_actions, steps) = (m.horizon * m.robot_action_dims.len(), m.num_steps);
         if actions_len != want_actions {
             return Err(fail(
@@ -403,7 +409,7 @@ impl ChunkOut {
 
 /// Runs one chunk on `observation` and writes the checked outputs (only on success).
 unsafe fn run_chunk(
-    p: &mut fp_policy,
+    p: &mut Policy,
     observation: &Observation,
     noise: *const f32,
     noise_len: usize,
@@ -416,10 +422,12 @@ unsafe fn run_chunk(
     } else {
         Noise::Given(unsafe { std::slice::from_raw_parts(noise, noise_len) })
     };
-    let patcher = unsafe { patcher.as_mut() }.map(|p| &mut p.patcher);
+    let mut patcher = match unsafe { patcher.as_ref() } {
+        Some(handle) => Some(handle.patcher.enter()?),
+        None => None,
+    };
     let chunk = p
-        .policy
-        .infer(observation, noise, patcher)
+        .infer(observation, noise, patcher.as_deref_mut())
         .map_err(|e| fail(policy_status(&e), e))?;
     unsafe { std::slice::from_raw_parts_mut(out.actions, out.actions_len) }
         .copy_from_slice(&chunk.actions);

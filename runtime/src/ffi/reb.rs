@@ -2,7 +2,7 @@
 
 use super::{
     c_str, checked, fail, fp_dtype, fp_status, free_handle, give, need, need_mut, read_sized,
-    versioned, write_sized,
+    versioned, write_sized, Exclusive,
 };
 use crate::kernels::{Bf16Kernel, Kernel};
 use crate::reb::{
@@ -68,7 +68,7 @@ pub struct fp_reb {
 
 /// A patcher with scratch for `max_rows` rows (one thread at a time).
 pub struct fp_patcher {
-    pub(super) patcher: Patcher,
+    pub(super) patcher: Exclusive<Patcher>,
 }
 
 /// `fp_patcher_options::precision`: f32 expert GEMMs (the default).
@@ -214,7 +214,12 @@ pub unsafe extern "C" fn fp_patcher_new(
         let out = unsafe { need_mut(out, "out") }?;
         let patcher = Patcher::new(reb.reb.clone(), max_rows)
             .map_err(|e| fail(fp_status::FP_STATUS_INVALID_ARGUMENT, e))?;
-        give(out, fp_patcher { patcher });
+        give(
+            out,
+            fp_patcher {
+                patcher: Exclusive::new(patcher),
+            },
+        );
         Ok(())
     })
 }
@@ -308,7 +313,12 @@ pub unsafe extern "C" fn fp_patcher_new_with_options(
             };
             fail(status, e)
         })?;
-        give(out, fp_patcher { patcher });
+        give(
+            out,
+            fp_patcher {
+                patcher: Exclusive::new(patcher),
+            },
+        );
         Ok(())
     })
 }
@@ -319,7 +329,10 @@ pub unsafe extern "C" fn fp_patcher_new_with_options(
 #[no_mangle]
 pub unsafe extern "C" fn fp_patcher_wake_workers(patcher: *const fp_patcher) -> fp_status {
     checked(|| {
-        unsafe { need(patcher, "patcher") }?.patcher.wake_workers();
+        unsafe { need(patcher, "patcher") }?
+            .patcher
+            .enter()?
+            .wake_workers();
         Ok(())
     })
 }
@@ -356,7 +369,7 @@ pub unsafe extern "C" fn fp_patcher_patch(
     info_out: *mut fp_patch_info,
 ) -> fp_status {
     checked(|| {
-        let p = &mut unsafe { need_mut(patcher, "patcher") }?.patcher;
+        let mut p = unsafe { need(patcher, "patcher") }?.patcher.enter()?;
         if hidden.is_null() {
             return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`hidden` is NULL"));
         }

@@ -3,7 +3,8 @@
 
 use super::reb::patch_info;
 use super::{
-    c_str, checked, fail, fail_static, fp_patch_info, fp_status, free_handle, give, need_mut,
+    c_str, checked, fail, fail_static, fp_patch_info, fp_status, free_handle, give, need, need_mut,
+    Exclusive,
 };
 use crate::shm::{ActionChunk, ChunkSubscriber, ShmClient, ShmError};
 use std::ffi::c_char;
@@ -70,8 +71,14 @@ const _: () = {
     assert!(offset_of!(fp_action_chunk, t_ready_ns) == offset_of!(ActionChunk, t_ready_ns));
 };
 
-/// A client of a patch sidecar's service (contract 3; one thread at a time).
+/// A client of a patch sidecar's service (contract 3; one thread at a time: a call made
+/// while another thread is inside it returns `FP_STATUS_BUSY`).
 pub struct fp_shm_client {
+    state: Exclusive<ClientState>,
+}
+
+/// What an `fp_shm_client` holds.
+struct ClientState {
     client: ShmClient,
     max_rows: usize,
     /// Rows of the request `fp_shm_client_loan` handed out (0: none).
@@ -80,7 +87,7 @@ pub struct fp_shm_client {
 
 /// A subscriber of an action-chunk service (contract 3; one thread at a time).
 pub struct fp_shm_chunk_subscriber {
-    subscriber: ChunkSubscriber,
+    subscriber: Exclusive<ChunkSubscriber>,
 }
 
 /// The status of a shared-memory failure, with its message for `fp_last_error()`. A
@@ -126,9 +133,11 @@ pub unsafe extern "C" fn fp_shm_client_open(
         give(
             out,
             fp_shm_client {
-                client,
-                max_rows,
-                loaned_rows: 0,
+                state: Exclusive::new(ClientState {
+                    client,
+                    max_rows,
+                    loaned_rows: 0,
+                }),
             },
         );
         Ok(())
@@ -148,7 +157,7 @@ pub unsafe extern "C" fn fp_shm_client_free(client: *mut fp_shm_client) {
 #[no_mangle]
 pub unsafe extern "C" fn fp_shm_client_arm(client: *mut fp_shm_client) -> fp_status {
     checked(|| {
-        let c = unsafe { need_mut(client, "client") }?;
+        let mut c = unsafe { need(client, "client") }?.state.enter()?;
         c.client.arm().map_err(|e| shm_fail(&e))
     })
 }
@@ -181,7 +190,7 @@ pub unsafe extern "C" fn fp_shm_client_patch(
     info_out: *mut fp_patch_info,
 ) -> fp_status {
     checked(|| {
-        let c = unsafe { need_mut(client, "client") }?;
+        let mut c = unsafe { need(client, "client") }?.state.enter()?;
         if hidden.is_null() {
             return Err(fail(fp_status::FP_STATUS_NULL_POINTER, "`hidden` is NULL"));
         }
@@ -230,7 +239,7 @@ pub unsafe extern "C" fn fp_shm_client_loan(
     z_out: *mut *mut f32,
 ) -> fp_status {
     checked(|| {
-        let c = unsafe { need_mut(client, "client") }?;
+        let mut c = unsafe { need(client, "client") }?.state.enter()?;
         let z_out = unsafe { need_mut(z_out, "z_out") }?;
         c.loaned_rows = 0;
         // ShmClient::loan checks rows (1..=max_rows: INVALID_ARGUMENT).
@@ -256,7 +265,7 @@ pub unsafe extern "C" fn fp_shm_client_send_loaned(
     info_out: *mut fp_patch_info,
 ) -> fp_status {
     checked(|| {
-        let c = unsafe { need_mut(client, "client") }?;
+        let mut c = unsafe { need(client, "client") }?.state.enter()?;
         let rows = c.loaned_rows;
         if rows == 0 {
             return Err(fail(
@@ -345,7 +354,12 @@ pub unsafe extern "C" fn fp_shm_chunk_subscriber_open(
         let service = c_str(service, "service")?;
         quiet_iceoryx2_by_default();
         let subscriber = ChunkSubscriber::open(service).map_err(|e| shm_fail(&e))?;
-        give(out, fp_shm_chunk_subscriber { subscriber });
+        give(
+            out,
+            fp_shm_chunk_subscriber {
+                subscriber: Exclusive::new(subscriber),
+            },
+        );
         Ok(())
     })
 }
@@ -370,7 +384,9 @@ pub unsafe extern "C" fn fp_shm_chunk_subscriber_receive(
     header_out: *mut fp_action_chunk,
 ) -> fp_status {
     checked(|| {
-        let s = unsafe { need_mut(subscriber, "subscriber") }?;
+        let mut s = unsafe { need(subscriber, "subscriber") }?
+            .subscriber
+            .enter()?;
         let header_out = unsafe { need_mut(header_out, "header_out") }?;
         if actions_out.is_null() {
             return Err(fail(
@@ -380,7 +396,7 @@ pub unsafe extern "C" fn fp_shm_chunk_subscriber_receive(
         }
         // SAFETY: the caller guarantees `actions_out` holds `actions_len` floats.
         let out = unsafe { std::slice::from_raw_parts_mut(actions_out, actions_len) };
-        match s.subscriber.receive(Duration::from_nanos(timeout_ns), out) {
+        match s.receive(Duration::from_nanos(timeout_ns), out) {
             Ok(Some(h)) => {
                 *header_out = h.into();
                 Ok(())

@@ -18,7 +18,7 @@ pub use load::{decode_weights, LoadError, MAX_EXPERTS, REB_FORMAT, REB_VERSION};
 pub use onnx_export::{export_reb_onnx, ExportError, OnnxVariant, RebWeights};
 pub use patcher::{
     ParsePrecisionError, PatchError, PatchInfo, Patcher, PatcherError, PatcherOptions, Precision,
-    RouteMode, MAX_ROUTES,
+    RouteMode, MAX_PATCH_ROWS, MAX_ROUTES,
 };
 pub use pool::{PoolError, MAX_THREADS};
 

@@ -19,6 +19,11 @@ use half::bf16;
 use std::sync::Arc;
 use std::time::Duration;
 
+/// The most rows a patcher takes (`max_rows`): far above any action chunk (pi0.5: 50),
+/// and small enough that its scratch (about `max_rows * (3 d + d_e)` floats) is always a
+/// sane allocation rather than an abort.
+pub const MAX_PATCH_ROWS: usize = 1 << 16;
+
 /// Size of the fixed route-probability arrays (contracts 3 and 4): K + 1 <= 16.
 pub const MAX_ROUTES: usize = 16;
 
@@ -135,6 +140,9 @@ pub enum PatcherError {
     /// `max_rows` was 0.
     #[error("max_rows must be at least 1")]
     ZeroRows,
+    /// `max_rows` is above [`MAX_PATCH_ROWS`].
+    #[error("max_rows = {0} is above the limit of {MAX_PATCH_ROWS} rows")]
+    TooManyRows(usize),
     /// `max_patch_norm` was not a finite positive number.
     #[error("max_patch_norm must be a finite number > 0, got {0}")]
     InvalidMaxPatchNorm(f32),
@@ -218,6 +226,13 @@ pub enum PatchError {
         /// The slice length.
         found: usize,
     },
+    /// Finite inputs gave a non-finite result (weights or hidden states so large that the
+    /// arithmetic overflows f32); nothing is written.
+    #[error("the patch of finite inputs gave a non-finite {what}: the REB's weights or the hidden states are too large for f32")]
+    NonFiniteOutput {
+        /// Which result: "router logit", "patch dZ", "patched hidden state Z'" or "action v".
+        what: &'static str,
+    },
     /// The patched-hidden output does not hold `rows * dim` values.
     #[error("patched hidden output holds {found} values, expected rows * dim = {expected}")]
     HiddenOutLength {
@@ -262,8 +277,10 @@ pub struct Patcher {
     pool: WorkerPool,
     /// The int8 path's scratch (int8 precision only).
     int8: Int8Scratch,
-    /// `Z'` when the caller does not ask for it (`max_rows * d`).
+    /// `Z'` (`max_rows * d`), copied to the caller's output once it is known finite.
     patched: Vec<f32>,
+    /// `v` (`max_rows * A`), copied to the caller's output once it is known finite.
+    actions: Vec<f32>,
 }
 
 /// The scratch of one thread's share of an expert route (its hidden columns).
@@ -293,6 +310,9 @@ impl Patcher {
     pub fn with_options(reb: Arc<Reb>, options: PatcherOptions) -> Result<Self, PatcherError> {
         if options.max_rows == 0 {
             return Err(PatcherError::ZeroRows);
+        }
+        if options.max_rows > MAX_PATCH_ROWS {
+            return Err(PatcherError::TooManyRows(options.max_rows));
         }
         if let Some(n) = options.max_patch_norm {
             if !(n.is_finite() && n > 0.0) {
@@ -381,6 +401,7 @@ impl Patcher {
             split,
             pool,
             patched: vec![0.0; rows * d],
+            actions: vec![0.0; rows * dims.action_dim],
             int8,
             reb,
             options,
@@ -442,13 +463,11 @@ impl Patcher {
         pooled.iter_mut().for_each(|p| *p *= inv_rows);
 
         // Steps 2-3: router probabilities and the Top-1 route.
-        let mut info = route(reb, pooled, &mut self.normed, self.options.route_mode);
+        let mut info = route(reb, pooled, &mut self.normed, self.options.route_mode)?;
 
-        // Step 4: Z' = Z + s * dZ with the selected expert (Null: Z' = Z).
+        // Step 4: Z' = Z + s * dZ with the selected expert (Null: Z' = Z), into scratch:
+        // the caller's outputs are written only once Z' and v are known finite.
         let patched: &[f32] = if info.route == 0 {
-            if let Some(out) = hidden_out {
-                out.copy_from_slice(&hidden[..rows * d]);
-            }
             &hidden[..rows * d]
         } else {
             let index = info.route as usize - 1;
@@ -487,25 +506,23 @@ impl Patcher {
                     *a += b;
                 }
             }
-            let dest = match hidden_out {
-                Some(out) => out,
-                None => &mut self.patched[..rows * d],
-            };
+            let dest = &mut self.patched[..rows * d];
             let scale = reb.config().residual_scale;
             let limit = self.options.max_patch_norm;
+            // `o - o` is 0 for every finite `o` and NaN otherwise: one subtract and add
+            // per value, vectorised with the residual add, screens Z' for NaN/Inf.
+            let mut screen = [0.0f32; 16];
             for ((z_out, z), dz) in dest
                 .chunks_exact_mut(d)
                 .zip(hidden.chunks_exact(d))
                 .zip(delta.chunks_exact(d))
             {
-                // `dot`'s 16 partial sums: a plain `sum` is one serial chain of 1024
-                // dependent adds per row (about 80 us for 50 rows).
-                let norm = dot(dz, dz).sqrt();
+                let norm = row_norm(dz).ok_or(PatchError::NonFiniteOutput { what: "patch dZ" })?;
                 info.max_delta_norm = info.max_delta_norm.max(norm);
                 let clamp = match limit {
                     Some(max) if norm > max => {
                         info.clamped_rows += 1;
-                        max / norm
+                        (max as f64 / norm as f64) as f32
                     }
                     _ => 1.0,
                 };
@@ -513,13 +530,33 @@ impl Patcher {
                 for ((o, &z), &dz) in z_out.iter_mut().zip(z).zip(dz) {
                     *o = z + s * dz;
                 }
+                screen_finite(&mut screen, z_out);
+            }
+            if !screen.iter().sum::<f32>().is_finite() {
+                return Err(PatchError::NonFiniteOutput {
+                    what: "patched hidden state Z'",
+                });
             }
             dest
         };
 
         // Step 5: v = Z' W_v^T + b_v.
-        if let (Some(out), Some((w_v, b_v))) = (action_out, reb.action_proj.as_ref()) {
-            reb.kernel().matmul(patched, rows, w_v, Some(b_v), out);
+        let actions = match (&action_out, reb.action_proj.as_ref()) {
+            (Some(_), Some((w_v, b_v))) => {
+                let v = &mut self.actions[..rows * dims.action_dim];
+                reb.kernel().matmul(patched, rows, w_v, Some(b_v), v);
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(PatchError::NonFiniteOutput { what: "action v" });
+                }
+                Some(&*v)
+            }
+            _ => None,
+        };
+        if let (Some(out), Some(v)) = (action_out, actions) {
+            out.copy_from_slice(v);
+        }
+        if let Some(out) = hidden_out {
+            out.copy_from_slice(patched);
         }
         Ok(info)
     }
@@ -617,8 +654,47 @@ fn expert_part(
     }
 }
 
-/// LayerNorm, router logits, softmax and the route (docs/method.md steps 2-3).
-fn route(reb: &Reb, pooled: &[f32], normed: &mut [f32], mode: RouteMode) -> PatchInfo {
+/// Adds `v - v` of every value to 16 lanes: they stay 0 while every value is finite.
+#[allow(clippy::eq_op)] // `v - v` is the point: 0 for finite `v`, NaN for NaN and Inf.
+fn screen_finite(lanes: &mut [f32; 16], values: &[f32]) {
+    let chunks = values.chunks_exact(16);
+    for &v in chunks.remainder() {
+        lanes[0] += v - v;
+    }
+    for c in chunks {
+        for i in 0..16 {
+            lanes[i] += c[i] - c[i];
+        }
+    }
+}
+
+/// `||dz||`, without overflow for finite rows whose squares overflow f32 (then in f64,
+/// scaled by the largest entry); None when an entry is NaN or infinite.
+fn row_norm(dz: &[f32]) -> Option<f32> {
+    // `dot`'s 16 partial sums: a plain `sum` is one serial chain of 1024 dependent adds
+    // per row (about 80 us for 50 rows).
+    let norm = dot(dz, dz).sqrt();
+    if norm.is_finite() {
+        return Some(norm);
+    }
+    let largest = dz.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+    if !largest.is_finite() || dz.iter().any(|v| v.is_nan()) {
+        return None;
+    }
+    let m = largest as f64;
+    let sum: f64 = dz.iter().map(|&v| (v as f64 / m).powi(2)).sum();
+    // Finite f32 entries: the norm is at most sqrt(len) * f32::MAX; saturate the report.
+    Some((m * sum.sqrt()).min(f32::MAX as f64) as f32)
+}
+
+/// LayerNorm, router logits, softmax and the route (docs/method.md steps 2-3). Logits
+/// that overflow (huge router weights) are an error, never NaN probabilities.
+fn route(
+    reb: &Reb,
+    pooled: &[f32],
+    normed: &mut [f32],
+    mode: RouteMode,
+) -> Result<PatchInfo, PatchError> {
     let router = &reb.router;
     let d = pooled.len();
     let mean = pooled.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
@@ -642,6 +718,11 @@ fn route(reb: &Reb, pooled: &[f32], normed: &mut [f32], mode: RouteMode) -> Patc
     for (k, logit) in logits.iter_mut().enumerate().take(routes) {
         let row = &router.proj_weight[k * d..(k + 1) * d];
         *logit = dot(row, normed) as f64 + router.proj_bias[k] as f64;
+        if !logit.is_finite() {
+            return Err(PatchError::NonFiniteOutput {
+                what: "router logit",
+            });
+        }
     }
     let max = logits[..routes]
         .iter()
@@ -665,13 +746,13 @@ fn route(reb: &Reb, pooled: &[f32], normed: &mut [f32], mode: RouteMode) -> Patc
         RouteMode::Null => 0,
         RouteMode::Expert(r) => r,
     };
-    PatchInfo {
+    Ok(PatchInfo {
         route,
         num_routes: routes as u32,
         probs,
         clamped_rows: 0,
         max_delta_norm: 0.0,
-    }
+    })
 }
 
 /// A dot product with 16 independent partial sums, so the compiler vectorises it.

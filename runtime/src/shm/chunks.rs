@@ -151,7 +151,8 @@ impl ChunkSubscriber {
 
     /// Waits up to `timeout` for the next chunk and copies its actions into `out`.
     ///
-    /// Returns `Ok(None)` when none arrived. `out` must hold at least `rows * action_dim`
+    /// Returns `Ok(None)` when none arrived in time (a chunk found after the timeout is
+    /// kept for the next call, never returned late). `out` must hold at least `rows * action_dim`
     /// values; it is written only when a chunk is returned. A chunk that does not fit is
     /// kept (an `InvalidArgument` error) and returned by the next call.
     pub fn receive(
@@ -169,6 +170,12 @@ impl ChunkSubscriber {
                     .map_err(|e| ipc_error("receive a chunk", &self.service, e))?,
             };
             if let Some(sample) = sample {
+                if Instant::now() > deadline {
+                    // Found after the timeout (this thread was preempted): a miss, and the
+                    // chunk stays for the next call, so nothing is lost.
+                    self.held = Some(sample);
+                    return Ok(None);
+                }
                 let header = *sample.user_header();
                 let n = header.rows as usize * header.action_dim as usize;
                 let payload: &[f32] = sample.payload();

@@ -306,27 +306,62 @@ impl ShmClient {
         };
         self.last_round_trip = start.elapsed();
         let h = *response.user_header();
-        read_response(
-            &h,
-            response.payload(),
+        let answer = Answer {
+            header: &h,
+            payload: response.payload(),
             seq,
             rows,
-            self.dim,
-            action_out,
-            hidden_out,
-        )
+            dim: self.dim,
+        };
+        answer.read(deadline_at, deadline, action_out, hidden_out)
     }
 }
 
-/// Checks a response against the request and copies its payload out.
-fn read_response(
+/// A response as received, with what the request asked for.
+struct Answer<'a> {
+    header: &'a PatchResponse,
+    payload: &'a [f32],
+    seq: u64,
+    rows: usize,
+    dim: usize,
+}
+
+impl Answer<'_> {
+    /// Checks the response, then the clock (an answer read after `deadline_at` is a
+    /// timeout and writes nothing), then copies the payload out.
+    fn read(
+        &self,
+        deadline_at: Instant,
+        deadline: Duration,
+        action_out: &mut [f32],
+        hidden_out: Option<&mut [f32]>,
+    ) -> Result<ShmPatch, ShmError> {
+        let (h, payload, seq, rows, dim) =
+            (self.header, self.payload, self.seq, self.rows, self.dim);
+        let patch = check_response(h, payload, seq, rows, dim, action_out.len(), &hidden_out)?;
+        // The last look at the clock: past it nothing is written. What remains after it
+        // is the copy of v (and Z'), a few microseconds.
+        if Instant::now() > deadline_at {
+            return Err(ShmError::Timeout(deadline));
+        }
+        let (v, z) = payload.split_at(action_out.len());
+        action_out.copy_from_slice(v);
+        if let Some(out) = hidden_out {
+            out.copy_from_slice(z);
+        }
+        Ok(patch)
+    }
+}
+
+/// Checks a response against the request and the caller's output buffers.
+fn check_response(
     h: &PatchResponse,
     payload: &[f32],
     seq: u64,
     rows: usize,
     dim: usize,
-    action_out: &mut [f32],
-    hidden_out: Option<&mut [f32]>,
+    action_len: usize,
+    hidden_out: &Option<&mut [f32]>,
 ) -> Result<ShmPatch, ShmError> {
     if h.version != WIRE_VERSION {
         return Err(ShmError::BadResponse(format!("wire version {}", h.version)));
@@ -357,17 +392,11 @@ fn read_response(
             payload.len()
         )));
     }
-    if action_out.len() != rows * a {
+    if action_len != rows * a {
         return Err(ShmError::InvalidArgument(format!(
-            "action_out holds {} values, the sidecar answers rows * action_dim = {}",
-            action_out.len(),
+            "action_out holds {action_len} values, the sidecar answers rows * action_dim = {}",
             rows * a
         )));
-    }
-    let (v, z) = payload.split_at(rows * a);
-    action_out.copy_from_slice(v);
-    if let Some(out) = hidden_out {
-        out.copy_from_slice(z);
     }
     Ok(ShmPatch {
         seq,

@@ -54,6 +54,14 @@ pub enum ShmError {
     /// The patch service does not exist (no sidecar has run with this name).
     #[error("service {0:?} is not available: is `failpatch sidecar` running?")]
     Unavailable(String),
+    /// Another sidecar already serves this patch service (one server per service).
+    #[error("service {service:?} is already served by another sidecar (pid {})", pid_list(.pids))]
+    AlreadyServed {
+        /// The service name.
+        service: String,
+        /// The process ids of the live sidecars found on it (empty: not identified).
+        pids: Vec<i32>,
+    },
     /// No response arrived before the deadline; the caller keeps its unpatched result.
     #[error("no response within the deadline of {0:?}")]
     Timeout(std::time::Duration),
@@ -77,11 +85,23 @@ impl ShmError {
                 FP_STATUS_INVALID_ARGUMENT
             }
             ShmError::Ipc { .. } | ShmError::Unavailable(_) => FP_STATUS_UNAVAILABLE,
+            ShmError::AlreadyServed { .. } => FP_STATUS_BUSY,
             ShmError::Timeout(_) => FP_STATUS_TIMEOUT,
             ShmError::Rejected(code) => crate::status::fp_status::from_code(*code),
             ShmError::BadResponse(_) => FP_STATUS_INVALID_FORMAT,
             ShmError::Interrupted => FP_STATUS_UNAVAILABLE,
         }
+    }
+}
+
+fn pid_list(pids: &[i32]) -> String {
+    match pids {
+        [] => "unknown".to_string(),
+        pids => pids
+            .iter()
+            .map(i32::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
     }
 }
 

@@ -29,6 +29,9 @@ use super::wire::{
 use super::{ipc_error, ShmError};
 use crate::reb::{PatchError, Patcher, Reb};
 
+/// The iceoryx2 node name of every sidecar (how a second one finds the first).
+const SIDECAR_NODE: &str = "failpatch-sidecar";
+
 /// How long one wait on the request-ready event lasts before the server checks for
 /// SIGINT/SIGTERM (a request that arrives wakes it at once).
 const WAKE_INTERVAL: Duration = Duration::from_millis(100);
@@ -147,7 +150,7 @@ impl Sidecar {
 
         // Our own SIGINT/SIGTERM flag (crate::signals), not iceoryx2's: installed before the
         // services exist, so a signal right after start-up is a clean shutdown.
-        let node = super::create_node("failpatch-sidecar")?;
+        let node = super::create_node(SIDECAR_NODE)?;
         if options.handle_signals {
             crate::signals::install_termination_handlers().map_err(|e| {
                 ShmError::InvalidArgument(format!("cannot install SIGINT/SIGTERM handlers: {e}"))
@@ -162,14 +165,35 @@ impl Sidecar {
             .request_response::<[f32], [f32]>()
             .request_user_header::<PatchRequest>()
             .response_user_header::<PatchResponse>()
+            // One server per service: iceoryx2 would otherwise let a second sidecar serve
+            // the same requests, and clients would get answers from either REB.
+            .max_servers(1)
             .open_or_create()
             .map_err(|e| ipc_error("open or create the patch service", &options.service, e))?;
+        let slice_len = options
+            .max_rows
+            .checked_mul(hidden_dim + action_dim)
+            .ok_or_else(|| {
+                ShmError::InvalidArgument(format!(
+                    "max_rows {} x {} values per row overflows",
+                    options.max_rows,
+                    hidden_dim + action_dim
+                ))
+            })?;
         let server = service
             .server_builder()
-            .initial_max_slice_len(options.max_rows * (hidden_dim + action_dim))
+            .initial_max_slice_len(slice_len)
             .allocation_strategy(AllocationStrategy::Static)
             .create()
-            .map_err(|e| ipc_error("create the patch server", &options.service, e))?;
+            .map_err(|e| match e {
+                iceoryx2::service::port_factory::server::ServerCreateError::ExceedsMaxSupportedServers => {
+                    ShmError::AlreadyServed {
+                        service: options.service.clone(),
+                        pids: running_sidecars(&service, node.id()),
+                    }
+                }
+                e => ipc_error("create the patch server", &options.service, e),
+            })?;
         let request_ready = node
             .service_builder(&names.request_ready)
             .event()
@@ -412,6 +436,37 @@ impl Sidecar {
             .send()
             .map_err(|e| Answer::Undeliverable(format!("{e:?}")))
     }
+}
+
+/// The process ids of the other live sidecars on `service`.
+fn running_sidecars(
+    service: &iceoryx2::service::port_factory::request_response::PortFactory<
+        ipc::Service,
+        [f32],
+        PatchRequest,
+        [f32],
+        PatchResponse,
+    >,
+    own: &iceoryx2::identifiers::UniqueNodeId,
+) -> Vec<i32> {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::service::port_factory::PortFactory as _;
+    let mut pids = Vec::new();
+    let _ = service.nodes(|state| {
+        if let NodeState::Alive(view) = state {
+            let sidecar = view
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_str() == SIDECAR_NODE);
+            if sidecar && view.id() != own {
+                if let Ok(pid) = view.id().pid::<ipc::Service>() {
+                    pids.push(pid.value());
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+    pids
 }
 
 /// How one request ended, when it did not end with a delivered answer.

@@ -26,7 +26,11 @@ const YIELD_FLOOR: Duration = Duration::from_micros(200);
 /// Calls `poll` until it yields a value or `deadline` passes, polling without pause until
 /// `spin_until` and then sleeping with `sleep(max)` (which may return early, and must not
 /// be trusted to return on time) at most until `SLEEP_GUARD` before the deadline.
-/// Returns `Ok(None)` once the deadline has passed, never later than one `poll` after it.
+///
+/// A value is returned only if the clock, read after the poll that produced it, is not
+/// past `deadline`: a value that arrived late (the thread was preempted between two
+/// looks, or the poll itself was slow) is dropped and the wait ends with `Ok(None)`, as
+/// it does once the deadline has passed, never later than one `poll` after it.
 pub fn wait_until<T, E>(
     deadline: Instant,
     spin_until: Instant,
@@ -34,12 +38,13 @@ pub fn wait_until<T, E>(
     mut sleep: impl FnMut(Duration),
 ) -> Result<Option<T>, E> {
     loop {
-        if let Some(value) = poll()? {
-            return Ok(Some(value));
-        }
+        let value = poll()?;
         let now = Instant::now();
-        if now >= deadline {
+        if now > deadline {
             return Ok(None);
+        }
+        if value.is_some() {
+            return Ok(value);
         }
         let left = deadline - now;
         if now >= spin_until && left > SLEEP_GUARD + MIN_SLEEP {
@@ -144,6 +149,19 @@ mod tests {
             asked.iter().all(|&d| d + SLEEP_GUARD <= budget),
             "{asked:?}"
         );
+        // A value that a poll produced after the deadline is a miss, not an answer (a slow
+        // poll stands for a thread preempted between two looks).
+        let deadline = Instant::now() + Duration::from_millis(1);
+        let got: Result<Option<u32>, ()> = wait_until(
+            deadline,
+            deadline,
+            || {
+                std::thread::sleep(Duration::from_millis(3));
+                Ok(Some(7))
+            },
+            |_| {},
+        );
+        assert_eq!(got, Ok(None));
         // Errors of the poll pass through.
         let got: Result<Option<u32>, &str> = wait_until(deadline, now, || Err("gone"), |_| {});
         assert_eq!(got, Err("gone"));
