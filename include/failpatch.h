@@ -1061,4 +1061,5 @@ typedef struct fp_tensor fp_tensor;
 typedef struct fp_policy_options fp_policy_options;
 typedef struct fp_controller_options fp_controller_options;
 typedef struct fp_patcher_options fp_patcher_options;
+typedef struct fp_raw_observation fp_raw_observation;
 #endif

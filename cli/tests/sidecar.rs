@@ -278,6 +278,23 @@ fn no_sidecar_is_unavailable_and_bad_arguments_are_refused() {
 }
 
 #[test]
+fn absurd_max_rows_is_refused_at_start_not_served_forever() {
+    let dir = tempfile::tempdir().unwrap();
+    let reb = write_reb(dir.path(), 0.0);
+    for rows in ["9223372036854775808", "1099511627776", "70000"] {
+        let out = Command::new(BIN)
+            .args(["sidecar", "--reb"])
+            .arg(&reb)
+            .args(["--service", &service("rows"), "--max-rows", rows])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "--max-rows {rows}: {stderr}");
+        assert!(stderr.contains("max_rows"), "--max-rows {rows}: {stderr}");
+    }
+}
+
+#[test]
 fn a_killed_sidecar_times_out_and_a_restarted_one_serves_the_same_client() {
     let dir = tempfile::tempdir().unwrap();
     let reb_path = write_reb(dir.path(), 0.0);
@@ -547,4 +564,156 @@ fn the_controller_publishes_every_chunk_it_produces() {
         assert!(Instant::now() < deadline, "second chunk never published");
     };
     assert_eq!((next.seq, next.chunk), (1, 1));
+}
+
+/// A REB like `write_reb`'s with another seed: another patch for the same input.
+fn write_other_reb(dir: &Path) -> PathBuf {
+    let path = dir.join("other.safetensors");
+    InitOptions {
+        hidden_dim: D,
+        expert_dim: 32,
+        num_experts: 4,
+        action_dim: A,
+        seed: 9,
+        null_bias: -4.0,
+        ..InitOptions::default()
+    }
+    .write(&path)
+    .unwrap();
+    path
+}
+
+/// Starts a second sidecar on `name` and returns its exit status and stderr.
+fn second_sidecar(reb: &Path, name: &str) -> (std::process::ExitStatus, String) {
+    let mut second = SidecarProcess::start(reb, name);
+    let status = second.wait();
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(second.0.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    (status, stderr)
+}
+
+#[test]
+fn a_second_sidecar_on_a_served_service_exits_1_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let (reb, other) = (write_reb(dir.path(), -4.0), write_other_reb(dir.path()));
+    let name = service("second");
+    let first = SidecarProcess::start(&reb, &name);
+    let mut client = connect(&name);
+    let z = hidden(ROWS, 2);
+    let (want, _) = patch_until_served(&mut client, &z, ROWS);
+    let (status, stderr) = second_sidecar(&other, &name);
+    assert_eq!(
+        status.code(),
+        Some(1),
+        "the second sidecar must not serve: {stderr}"
+    );
+    let line = stderr.trim_end();
+    assert!(!line.contains('\n'), "one line: {stderr:?}");
+    assert!(
+        line.contains("already served") && line.contains(&first.0.id().to_string()),
+        "the error names the running sidecar (pid {}): {line}",
+        first.0.id()
+    );
+    // Every answer still comes from the first sidecar's REB.
+    for _ in 0..100 {
+        assert_eq!(patch_until_served(&mut client, &z, ROWS).0, want);
+    }
+}
+
+#[test]
+fn under_cpu_load_with_a_kill_and_a_second_sidecar_no_ok_is_late_or_from_another_reb() {
+    let dir = tempfile::tempdir().unwrap();
+    let (reb, other) = (write_reb(dir.path(), -4.0), write_other_reb(dir.path()));
+    let name = service("stress");
+    let z = hidden(ROWS, 3);
+    let want = {
+        let reb = Arc::new(Reb::load(&reb).unwrap());
+        let mut local = Patcher::new(reb, ROWS).unwrap();
+        let mut v = vec![0.0; ROWS * A];
+        local.patch(&z, ROWS, D, Some(&mut v), None).unwrap();
+        v
+    };
+    let mut sidecar = SidecarProcess::start(&reb, &name);
+    let mut client = connect(&name);
+    patch_until_served(&mut client, &z, ROWS);
+
+    // Two busy threads on this 2-core machine's cores: the client and the sidecar are
+    // preempted at random points, as on a loaded robot computer.
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let load: Vec<_> = (0..2)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    // The return after the library's last look at the clock; a preemption in it is
+    // allowed for 1 % of the answers.
+    let slack = Duration::from_micros(500);
+    let (mut calls, mut ok, mut late) = (0u32, 0u32, Vec::new());
+    let mut round = |client: &mut ShmClient, n: u32| {
+        for i in 0..n {
+            let budget = Duration::from_micros([300, 1000, 3000][i as usize % 3]);
+            let mut v = vec![f32::NAN; ROWS * A];
+            let started = Instant::now();
+            let result = client.patch(&z, ROWS, budget, &mut v, None);
+            let took = started.elapsed();
+            calls += 1;
+            match result {
+                Ok(_) => {
+                    ok += 1;
+                    assert_eq!(v, want, "an answer from another REB");
+                    if took > budget + slack {
+                        late.push((budget, took));
+                    }
+                }
+                Err(ShmError::Timeout(_)) => {
+                    assert!(v.iter().all(|x| x.is_nan()), "outputs written on a miss")
+                }
+                Err(e) => panic!("{e}"),
+            }
+        }
+    };
+    round(&mut client, 600);
+    let (status, stderr) = second_sidecar(&other, &name);
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    round(&mut client, 600);
+    sidecar.0.kill().unwrap();
+    sidecar.wait();
+    round(&mut client, 50);
+    let _restarted = SidecarProcess::start(&reb, &name);
+    // Served again (the deadline-free wait), then more rounds against the new process.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while client
+        .patch(
+            &z,
+            ROWS,
+            Duration::from_millis(200),
+            &mut vec![0.0; ROWS * A],
+            None,
+        )
+        .is_err()
+    {
+        assert!(
+            Instant::now() < deadline,
+            "the restarted sidecar never served"
+        );
+    }
+    round(&mut client, 600);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for t in load {
+        t.join().unwrap();
+    }
+    assert!(ok > 0, "no request was served under load ({calls} calls)");
+    assert!(
+        late.len() as u32 <= calls / 100,
+        "{} of {ok} OK answers came back after their deadline + {slack:?}: {:?}",
+        late.len(),
+        &late[..late.len().min(10)]
+    );
+    eprintln!("stress: {calls} calls, {ok} OK, {} late", late.len());
 }

@@ -303,6 +303,20 @@ def run_reb(tag, d, d_e, K, A, timing=False):
     view[:] = z
     loaned = client.send_loaned(SLOW)
     assert loaned is not None and np.array_equal(loaned[0], good[0]), f"{tag}: loaned request answered differently"
+    # The sent loan's memory is iceoryx2's again (a later request may use it): the view
+    # must not write into it any more.
+    assert not view.flags.writeable, f"{tag}: a sent loan's view is still writable"
+    try:
+        view[0, 0] = 1.0
+        raise AssertionError("writing through a sent loan's view must raise")
+    except ValueError:
+        pass
+    stale = client.loan(z.shape[0])
+    fresh = client.loan(z.shape[0])  # a new loan releases the unsent one: read-only view
+    assert not stale.flags.writeable, f"{tag}: a released loan's view is still writable"
+    fresh[:] = z
+    again = client.send_loaned(SLOW)
+    assert again is not None and np.array_equal(again[0], good[0]), f"{tag}: second loan"
     try:
         client.send_loaned(SLOW)
         raise AssertionError("send_loaned() without a loan must raise")
@@ -361,6 +375,42 @@ def run_reb(tag, d, d_e, K, A, timing=False):
     assert rc == 0, f"sidecar exited {rc} on SIGTERM:\n{sc.log_tail()}"
     client.close()
     print(f"[{tag}] restart after a clean exit serves the same client; SIGTERM -> exit 0")
+
+
+def test_deadline_is_kept():
+    """An answer taken after its deadline is a miss (None), never a late result: with
+    budgets below and around the round trip, no result may come back after its deadline
+    (beyond the return itself; a preemption right after the last look at the clock is
+    allowed once per hundred calls)."""
+    reb = os.path.join(TMP, "deadline.safetensors")
+    run_cli("init-reb", "--out", reb, "--hidden-dim", 256, "--expert-dim", 64, "--experts", 2,
+            "--action-dim", 8, "--seed", 5)
+    service = f"failpatch-pytest/{PID}/deadline"
+    sc = Sidecar(reb, service)
+    client = open_client(service, 256, sc)
+    z = (np.random.default_rng(2).standard_normal((50, 256)) * 0.7).astype(np.float32)
+    wait_served(client, z, sc)
+    slack = 200e-6  # the return after the clock's last look
+    report = []
+    for budget in (50e-6, 150e-6, 300e-6, 1e-3):
+        calls, ok, late = 300, 0, []
+        for _ in range(calls):
+            t0 = time.monotonic()
+            res = client.patch(z, budget)
+            took = time.monotonic() - t0
+            if res is not None:
+                ok += 1
+                if took > budget + slack:
+                    late.append(took)
+        assert len(late) <= calls // 100, (
+            f"budget {budget * 1e6:.0f} us: {len(late)} of {ok} OK results came back late "
+            f"(worst {max(late) * 1e6:.0f} us)")
+        report.append(f"{budget * 1e6:.0f} us: {ok}/{calls} OK, {len(late)} late")
+    assert client.patch(z, SLOW) is not None, "still served after the misses"
+    sc.proc.send_signal(signal.SIGINT)
+    assert sc.proc.wait(timeout=10) == 0
+    client.close()
+    print(f"[deadline] {'; '.join(report)}")
 
 
 def test_small():
@@ -522,7 +572,7 @@ def test_layouts():
 
 
 TESTS = [test_layouts, test_small, test_action_chunks, test_signal_at_start, test_default_dims,
-         test_rtt_thin]
+         test_rtt_thin, test_deadline_is_kept]
 
 
 def main():

@@ -73,6 +73,7 @@ DEFAULT_PATCH_SERVICE = "failpatch/patch"
 # than MIN_SLEEP_S are polled instead. The same values as the Rust client (runtime/src/shm).
 SPIN_FLOOR_S = 150e-6
 SPIN_CAP_S = 3e-3
+YIELD_FLOOR_S = 200e-6  # within this of the deadline a poll spins without yielding
 SLEEP_GUARD_S = 10e-3
 MIN_SLEEP_S = 500e-6
 DEFAULT_ACTIONS_SERVICE = "failpatch/actions"
@@ -372,13 +373,27 @@ class FailPatchClient:
         """Loans a request of `rows` rows in shared memory, as a writable float32 array
         [rows, dim] over it: write Z into it directly (from PyTorch: one
         `torch.from_numpy(view).copy_(z)` from the GPU, no host-side copy after that),
-        then call send_loaned(). A new loan releases an unsent one."""
+        then call send_loaned(). A new loan releases an unsent one.
+
+        The array is valid until send_loaned() or the next loan(): then it becomes
+        read-only (a write raises ValueError), since its memory is iceoryx2's and may
+        already hold a later request. Views derived from it (e.g. torch.from_numpy) are
+        not tracked: do not keep them past send_loaned()."""
         if not 1 <= rows <= self.max_rows:
             raise ValueError(f"rows = {rows} is outside 1..={self.max_rows} (max_rows)")
         self._drop_loan()
         req = self._client.loan_slice_uninit(rows * self.dim)
         self._loan = (req, int(rows))
-        return _f32_view(req.payload_ptr, rows * self.dim).reshape(rows, self.dim)
+        view = _f32_view(req.payload_ptr, rows * self.dim).reshape(rows, self.dim)
+        self._loan_view = view
+        return view
+
+    def _invalidate_loan_view(self) -> None:
+        """Makes the array the last loan() returned read-only (its memory is no longer
+        this caller's to write)."""
+        view = self.__dict__.pop("_loan_view", None)
+        if view is not None:
+            view.flags.writeable = False
 
     def send_loaned(
         self, deadline_s: float, return_hidden: bool = False, *, episode: int = 0, chunk: int = 0, step: int = 0
@@ -389,6 +404,7 @@ class FailPatchClient:
             raise ValueError("no loaned request to send: call loan() first")
         req, rows = self._loan
         self._loan = None
+        self._invalidate_loan_view()
         t_end = time.monotonic() + deadline_s
         if deadline_s <= 0:
             req.delete()
@@ -399,6 +415,7 @@ class FailPatchClient:
         return self._result(res, rows, self.dim, return_hidden)
 
     def _drop_loan(self) -> None:
+        self._invalidate_loan_view()
         if self.__dict__.get("_loan") is not None:
             req, _ = self._loan
             self._loan = None
@@ -536,8 +553,14 @@ class FailPatchClient:
             if resp is not None:
                 out = self._take(resp, seq)
                 if out is not None:
+                    now = time.monotonic()
+                    self._last_round_trip = now - start
+                    if now > t_end:
+                        # Taken after the deadline (this thread was slow or preempted): a
+                        # miss, never a late answer.
+                        self.misses += 1
+                        return None
                     self.last_response = out[0]
-                    self._last_round_trip = time.monotonic() - start
                     return out
                 continue  # stale: look again at once
             if not pending.is_connected:
@@ -546,7 +569,7 @@ class FailPatchClient:
                 resp = pending.receive()
                 if resp is not None:
                     out = self._take(resp, seq)
-                    if out is not None:
+                    if out is not None and time.monotonic() <= t_end:
                         self.last_response = out[0]
                         return out
                 self.misses += 1
@@ -557,7 +580,11 @@ class FailPatchClient:
                 self.misses += 1
                 return None
             if now < spin_until or left <= SLEEP_GUARD_S + MIN_SLEEP_S:
-                continue  # poll
+                # Poll, yielding the CPU between looks (as the Rust client does): the
+                # sidecar may be waiting for this core. The last 200 us are spun.
+                if left > YIELD_FLOOR_S:
+                    os.sched_yield()
+                continue
             # Drop old wake-ups, look again, then sleep at most until the guard.
             self._drain_events()
             if pending.has_response:
@@ -663,7 +690,11 @@ class ActionChunkSubscriber:
     def receive(self, timeout_s: float) -> Optional[Tuple[ActionChunk, np.ndarray]]:
         """Waits up to timeout_s for the next chunk; None when none arrived."""
         t_end = time.monotonic() + timeout_s
+        first_look = True
         while True:
+            if not first_look and time.monotonic() > t_end:
+                return None  # never take a chunk after the timeout: it stays queued
+            first_look = False
             got = self.try_receive()
             if got is not None:
                 return got

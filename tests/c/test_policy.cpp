@@ -16,6 +16,7 @@
 #include "st_mini.h"
 
 #include <array>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstddef>
@@ -764,6 +765,157 @@ void test_raw(const std::string &workdir, const std::string &small_dir) {
               w, state.size());
 }
 
+// Issue 30: push from a camera thread while another ticks and a third reads the stats
+// (contract 4's advice, under ASan in CI); two threads on one policy get a right chunk or
+// FP_STATUS_BUSY, never a wrong one; a bad observation fails one inference, is reported,
+// and the next good one is served.
+void test_concurrency(const std::string &dir) {
+  fp_controller_options opt = fp_controller_options_default();
+  opt.n_exec = 4;
+  opt.lead = 2;
+  fp_controller *c = nullptr;
+  CHECK_STATUS(fp_controller_new(dir.c_str(), nullptr, &opt, &c), FP_STATUS_OK);
+  if (!c) return;
+  std::atomic<bool> stop{false};
+  std::atomic<int> push_failures{0}, stats_failures{0}, pushes{0};
+  std::thread camera([&] {
+    Observation obs;
+    auto inputs = obs.tensors();
+    for (int i = 0; !stop.load(); i++) {
+      obs.image[i % IMG] += 0.001f;
+      if (fp_controller_push_observation(c, inputs.data(), 4) != FP_STATUS_OK) push_failures++;
+      pushes++;
+      std::this_thread::yield();
+    }
+  });
+  std::thread monitor([&] {
+    while (!stop.load()) {
+      struct fp_controller_stats st;
+      st.struct_size = sizeof st;
+      if (fp_controller_stats(c, &st) != FP_STATUS_OK) stats_failures++;
+      std::this_thread::yield();
+    }
+  });
+  std::vector<float> action(R, kSentinel);
+  int fresh = 0, busy = 0;
+  const auto start = std::chrono::steady_clock::now();
+  while (fresh < 60 && std::chrono::steady_clock::now() - start < std::chrono::seconds(120)) {
+    fp_controller_wait_ready(c, 2'000'000'000);
+    fp_tick_status ts = FP_TICK_NOT_READY;
+    fp_status s = fp_controller_tick(c, action.data(), R, &ts);
+    if (s == FP_STATUS_BUSY) busy++;
+    CHECK(s == FP_STATUS_OK, "tick: %d (%s)", int(s), fp_last_error());
+    if (ts == FP_TICK_OK) fresh++;
+    for (float x : action) CHECK(std::isfinite(x) || x == kSentinel, "action %g", x);
+  }
+  // A second thread ticking at the same time gets BUSY or a tick, never a crash.
+  std::thread second([&] {
+    std::vector<float> mine(R);
+    for (int i = 0; i < 200; i++) {
+      fp_tick_status ts;
+      fp_status s = fp_controller_tick(c, mine.data(), R, &ts);
+      if (s != FP_STATUS_OK && s != FP_STATUS_BUSY) push_failures++;
+    }
+  });
+  for (int i = 0; i < 200; i++) {
+    fp_tick_status ts;
+    fp_status s = fp_controller_tick(c, action.data(), R, &ts);
+    CHECK(s == FP_STATUS_OK || s == FP_STATUS_BUSY, "two tickers: %d", int(s));
+  }
+  second.join();
+  stop = true;
+  camera.join();
+  monitor.join();
+  CHECK(fresh >= 60, "%d fresh ticks while a thread pushed", fresh);
+  CHECK(busy == 0, "a lone ticker got BUSY %d times", busy);
+  CHECK(pushes.load() > 0 && push_failures.load() == 0, "%d of %d pushes failed",
+        push_failures.load(), pushes.load());
+  CHECK(stats_failures.load() == 0, "%d stats calls failed", stats_failures.load());
+  struct fp_controller_stats st;
+  st.struct_size = sizeof st;
+  CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
+  CHECK(st.errors == 0 && st.last_error == FP_STATUS_OK, "errors %llu, last %d",
+        static_cast<unsigned long long>(st.errors), int(st.last_error));
+
+  // A token id far outside the vocabulary: that inference fails, the failure is counted
+  // and reported, and the next good observation is served.
+  CHECK_STATUS(fp_controller_take_inference_error(c), FP_STATUS_OK);
+  {
+    Observation bad;
+    bad.tokens[2] = int64_t{1} << 40;
+    auto inputs = bad.tensors();
+    fp_status s = fp_controller_push_observation(c, inputs.data(), 4);
+    if (s == FP_STATUS_OK) {
+      // Let the controller run out of its chunk so that the next request is the bad one.
+      for (int i = 0; i < int(H) + 2; i++) {
+        fp_tick_status ts;
+        fp_controller_tick(c, action.data(), R, &ts);
+        fp_controller_wait_ready(c, 2'000'000'000);
+      }
+      st.struct_size = sizeof st;
+      CHECK_STATUS(fp_controller_stats(c, &st), FP_STATUS_OK);
+      CHECK(st.errors >= 1 && st.last_error != FP_STATUS_OK, "bad tokens: errors %llu",
+            static_cast<unsigned long long>(st.errors));
+      fp_status e = fp_controller_take_inference_error(c);
+      CHECK(e != FP_STATUS_OK && std::strstr(fp_last_error(), "inference failed"),
+            "take_inference_error: %d (%s)", int(e), fp_last_error());
+    } else {
+      // Refused at the push (validated there): that is reporting too.
+      CHECK(s == FP_STATUS_INVALID_ARGUMENT, "push of bad tokens: %d (%s)", int(s),
+            fp_last_error());
+    }
+    Observation good;
+    auto ok_inputs = good.tensors();
+    const auto t0 = std::chrono::steady_clock::now();
+    int served = 0;
+    while (served == 0 && std::chrono::steady_clock::now() - t0 < std::chrono::seconds(60)) {
+      CHECK_STATUS(fp_controller_push_observation(c, ok_inputs.data(), 4), FP_STATUS_OK);
+      fp_controller_wait_ready(c, 2'000'000'000);
+      fp_tick_status ts;
+      CHECK_STATUS(fp_controller_tick(c, action.data(), R, &ts), FP_STATUS_OK);
+      st.struct_size = sizeof st;
+      fp_controller_stats(c, &st);
+      if (ts == FP_TICK_OK && st.chunks > 0) served++;
+    }
+    CHECK(served > 0, "no chunk after a bad observation");
+  }
+  fp_controller_free(c);
+
+  // One policy, two threads: each call is a right chunk or BUSY with nothing written.
+  fp_policy *policy = nullptr;
+  CHECK_STATUS(fp_policy_load(dir.c_str(), nullptr, &policy), FP_STATUS_OK);
+  if (!policy) return;
+  Observation obs;
+  auto inputs = obs.tensors();
+  Infer want;
+  CHECK_STATUS(infer(policy, inputs.data(), 4, 5, nullptr, want), FP_STATUS_OK);
+  std::atomic<int> right{0}, wrong{0}, busy_calls{0}, errors{0};
+  auto worker = [&] {
+    for (int i = 0; i < 60; i++) {
+      Infer got;
+      fp_status s = infer(policy, inputs.data(), 4, 5, nullptr, got);
+      if (s == FP_STATUS_OK) {
+        (got.actions == want.actions ? right : wrong)++;
+      } else if (s == FP_STATUS_BUSY) {
+        busy_calls++;
+        if (!all_sentinel(got.actions)) wrong++;
+      } else {
+        errors++;
+      }
+    }
+  };
+  std::thread a(worker), b(worker);
+  a.join();
+  b.join();
+  CHECK(wrong.load() == 0 && errors.load() == 0, "shared policy: %d wrong, %d errors",
+        wrong.load(), errors.load());
+  CHECK(right.load() + busy_calls.load() == 120 && right.load() > 0,
+        "shared policy: %d right, %d busy", right.load(), busy_calls.load());
+  std::printf("concurrency: %d fresh ticks beside %d pushes; shared policy %d right, %d busy\n",
+              fresh, pushes.load(), right.load(), busy_calls.load());
+  fp_policy_free(policy);
+}
+
 }  // namespace
 
 int main(int argc, char **argv) {
@@ -778,6 +930,7 @@ int main(int argc, char **argv) {
   test_controller(dir, reb, wrong);
   test_controller_auto_rt(dir, reb);
   test_raw(workdir, dir);
+  test_concurrency(dir);
   std::printf("test_policy: %d checks, %d failures\n", checks, failures);
   return failures == 0 ? 0 : 1;
 }

@@ -161,6 +161,7 @@ impl ChunkSubscriber {
         out: &mut [f32],
     ) -> Result<Option<ActionChunk>, ShmError> {
         let deadline = Instant::now() + timeout;
+        let mut first_look = true;
         loop {
             let sample = match self.held.take() {
                 Some(held) => Some(held),
@@ -170,9 +171,10 @@ impl ChunkSubscriber {
                     .map_err(|e| ipc_error("receive a chunk", &self.service, e))?,
             };
             if let Some(sample) = sample {
-                if Instant::now() > deadline {
-                    // Found after the timeout (this thread was preempted): a miss, and the
-                    // chunk stays for the next call, so nothing is lost.
+                if !first_look && Instant::now() > deadline {
+                    // Found after the timeout (this thread slept or was preempted past
+                    // it): a miss, and the chunk stays for the next call, so nothing is
+                    // lost. A chunk already queued when the call began is always taken.
                     self.held = Some(sample);
                     return Ok(None);
                 }
@@ -198,6 +200,7 @@ impl ChunkSubscriber {
                 return Ok(None);
             }
             std::thread::sleep(POLL_INTERVAL.min(deadline - now));
+            first_look = false;
         }
     }
 }
