@@ -15,6 +15,7 @@ pub mod controller;
 pub mod export;
 pub mod ffi;
 pub mod kernels;
+pub mod limits;
 pub mod onnx_proto;
 pub mod policy;
 pub mod preprocess;

@@ -46,6 +46,19 @@ pub enum TensorFileError {
         /// What was expected, in words.
         expected: String,
     },
+    /// A tensor's shape has a dimension or an element count over the cap
+    /// ([`crate::limits::MAX_TENSOR_ELEMENTS`]).
+    #[error("{path}: tensor `{name}` has shape {shape:?}: each dimension and the element count must be at most {cap}")]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// The tensor name.
+        name: String,
+        /// Its shape.
+        shape: Vec<usize>,
+        /// The cap.
+        cap: usize,
+    },
     /// The output could not be serialised.
     #[error("{path}: cannot write: {reason}")]
     Write {
@@ -67,10 +80,13 @@ pub struct F32Tensor {
 
 /// Reads the F32 tensor `name` from a safetensors file.
 pub fn read_f32(path: &Path, name: &str) -> Result<F32Tensor, TensorFileError> {
-    let bytes = std::fs::read(path).map_err(|source| TensorFileError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes =
+        crate::limits::read_file(path, crate::limits::MAX_TENSOR_FILE_BYTES).map_err(|source| {
+            TensorFileError::Io {
+                path: path.to_path_buf(),
+                source,
+            }
+        })?;
     let file = SafeTensors::deserialize(&bytes).map_err(|e| TensorFileError::Invalid {
         path: path.to_path_buf(),
         reason: e.to_string(),
@@ -79,6 +95,16 @@ pub fn read_f32(path: &Path, name: &str) -> Result<F32Tensor, TensorFileError> {
         path: path.to_path_buf(),
         name: name.to_string(),
     })?;
+    // Every dimension and the element count are capped (a `[2^40, 0]` tensor holds no
+    // bytes, but whoever sizes buffers from its shape would allocate 2^40 rows).
+    if crate::limits::elements(view.shape(), crate::limits::MAX_TENSOR_ELEMENTS).is_none() {
+        return Err(TensorFileError::TooLarge {
+            path: path.to_path_buf(),
+            name: name.to_string(),
+            shape: view.shape().to_vec(),
+            cap: crate::limits::MAX_TENSOR_ELEMENTS,
+        });
+    }
     if view.dtype() != Dtype::F32 {
         return Err(TensorFileError::Mismatch {
             path: path.to_path_buf(),

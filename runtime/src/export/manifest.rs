@@ -202,15 +202,29 @@ pub(super) fn invalid(key: &str, reason: impl Into<String>) -> ManifestError {
     }
 }
 
-fn positive(json: &Value, key: &str) -> Result<usize, ManifestError> {
+/// A positive integer of at most `cap` (the documented limits of [`crate::limits`]).
+fn positive(json: &Value, key: &str, cap: usize) -> Result<usize, ManifestError> {
     let v = json.get(key).ok_or_else(|| missing(key))?;
     match v.as_u64() {
-        Some(n) if n > 0 => usize::try_from(n).map_err(|_| invalid(key, "too large")),
+        Some(n) if n > 0 => usize::try_from(n)
+            .ok()
+            .filter(|&n| n <= cap)
+            .ok_or_else(|| invalid(key, format!("{n} is larger than the limit of {cap}"))),
         _ => Err(invalid(
             key,
             format!("expected a positive integer, found {v}"),
         )),
     }
+}
+
+/// `a * b` if it is at most `cap`.
+fn product(key: &str, what: &str, a: usize, b: usize, cap: usize) -> Result<usize, ManifestError> {
+    a.checked_mul(b).filter(|&n| n <= cap).ok_or_else(|| {
+        invalid(
+            key,
+            format!("{what} = {a} * {b} is larger than the limit of {cap}"),
+        )
+    })
 }
 
 fn file_name(json: &Value, key: &str, required: bool) -> Result<Option<String>, ManifestError> {
@@ -241,10 +255,12 @@ impl Manifest {
     /// Reads `policy.json` from a policy directory.
     pub fn load(dir: &Path) -> Result<Self, ManifestError> {
         let path = dir.join("policy.json");
-        let text = std::fs::read_to_string(&path).map_err(|source| ManifestError::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let text = crate::limits::read_text(&path, crate::limits::MAX_MANIFEST_BYTES).map_err(
+            |source| ManifestError::Io {
+                path: path.clone(),
+                source,
+            },
+        )?;
         let json: Value = serde_json::from_str(&text).map_err(|e| ManifestError::Json {
             path,
             reason: e.to_string(),
@@ -278,11 +294,26 @@ impl Manifest {
                 ))
             }
         };
-        let horizon = positive(json, "horizon")?;
-        let action_dim = positive(json, "action_dim")?;
-        let hidden_dim = positive(json, "hidden_dim")?;
-        let num_steps = positive(json, "num_steps")?;
-        let n_exec = positive(json, "n_exec")?;
+        use crate::limits::{MAX_CHUNK_VALUES, MAX_DIM, MAX_HORIZON, MAX_NUM_STEPS};
+        let horizon = positive(json, "horizon", MAX_HORIZON)?;
+        let action_dim = positive(json, "action_dim", MAX_DIM)?;
+        let hidden_dim = positive(json, "hidden_dim", MAX_DIM)?;
+        let num_steps = positive(json, "num_steps", MAX_NUM_STEPS)?;
+        let n_exec = positive(json, "n_exec", MAX_HORIZON)?;
+        product(
+            "hidden_dim",
+            "horizon * hidden_dim",
+            horizon,
+            hidden_dim,
+            MAX_CHUNK_VALUES,
+        )?;
+        product(
+            "action_dim",
+            "horizon * action_dim",
+            horizon,
+            action_dim,
+            MAX_CHUNK_VALUES,
+        )?;
         if n_exec > horizon {
             return Err(invalid(
                 "n_exec",
@@ -307,6 +338,7 @@ impl Manifest {
             )
         })?;
         let mut observation = Vec::with_capacity(obs.len());
+        let mut total_elements = 0usize;
         for (name, spec) in obs {
             let key = format!("observation.{name}");
             let shape = spec
@@ -324,6 +356,27 @@ impl Manifest {
                         "expected a list of non-negative integers",
                     )
                 })?;
+            if shape.len() > crate::limits::MAX_RANK {
+                return Err(invalid(
+                    &format!("{key}.shape"),
+                    format!(
+                        "{} dimensions, more than the limit of {}",
+                        shape.len(),
+                        crate::limits::MAX_RANK
+                    ),
+                ));
+            }
+            let cap = crate::limits::MAX_OBSERVATION_ELEMENTS;
+            let elements = crate::limits::elements(&shape, cap)
+                .and_then(|n| total_elements.checked_add(n))
+                .filter(|&n| n <= cap)
+                .ok_or_else(|| {
+                    invalid(
+                        &format!("{key}.shape"),
+                        format!("{shape:?}: the observation would hold more than the limit of {cap} elements"),
+                    )
+                })?;
+            total_elements = elements;
             let dtype = spec
                 .get("dtype")
                 .ok_or_else(|| missing(&format!("{key}.dtype")))?;
@@ -390,6 +443,19 @@ impl Manifest {
                     .collect::<Option<Vec<_>>>()
             })
             .ok_or_else(|| invalid("robot_action_dims", "expected a list of column indices"))?;
+        if robot_action_dims.len() > crate::limits::MAX_DIM {
+            return Err(invalid(
+                "robot_action_dims",
+                format!("more than the limit of {} columns", crate::limits::MAX_DIM),
+            ));
+        }
+        product(
+            "robot_action_dims",
+            "horizon * robot dims",
+            horizon,
+            robot_action_dims.len(),
+            MAX_CHUNK_VALUES,
+        )?;
         if robot_action_dims.is_empty() {
             return Err(invalid(
                 "robot_action_dims",

@@ -158,7 +158,8 @@ impl Observation {
             path: path.to_path_buf(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| file_err(e.to_string()))?;
+        let bytes = crate::limits::read_file(path, crate::limits::MAX_TENSOR_FILE_BYTES)
+            .map_err(|e| file_err(e.to_string()))?;
         let file = SafeTensors::deserialize(&bytes)
             .map_err(|e| file_err(format!("not valid safetensors: {e}")))?;
         let mut tensors = Vec::with_capacity(specs.len());

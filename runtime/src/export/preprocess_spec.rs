@@ -15,6 +15,7 @@
 //! ```
 
 use super::manifest::{invalid, missing, ElemType, InputSpec, ManifestError};
+use crate::limits::{MAX_DIM, MAX_IMAGE_PIXELS};
 use serde_json::Value;
 
 /// How a camera frame is brought to the model's size.
@@ -129,17 +130,18 @@ fn opt_string(json: &Value, parent: &str, key: &str) -> Result<Option<String>, M
     }
 }
 
-fn count(json: &Value, parent: &str, key: &str) -> Result<usize, ManifestError> {
+/// A positive integer of at most `cap` (the documented limits of [`crate::limits`]).
+fn count(json: &Value, parent: &str, key: &str, cap: usize) -> Result<usize, ManifestError> {
     let v = get(json, parent, key)?;
-    v.as_u64()
+    let name = format!("{parent}.{key}");
+    let n = v
+        .as_u64()
         .filter(|&n| n > 0)
-        .and_then(|n| usize::try_from(n).ok())
-        .ok_or_else(|| {
-            invalid(
-                &format!("{parent}.{key}"),
-                format!("expected a positive integer, found {v}"),
-            )
-        })
+        .ok_or_else(|| invalid(&name, format!("expected a positive integer, found {v}")))?;
+    usize::try_from(n)
+        .ok()
+        .filter(|&n| n <= cap)
+        .ok_or_else(|| invalid(&name, format!("{n} is larger than the limit of {cap}")))
 }
 
 fn floats(json: &Value, parent: &str, key: &str, len: usize) -> Result<Vec<f32>, ManifestError> {
@@ -226,11 +228,24 @@ impl PreprocessSpec {
                 key: string(cam, &at, "key")?,
                 tensor: string(cam, &at, "tensor")?,
                 mask: opt_string(cam, &at, "mask")?,
-                height: count(cam, &at, "height")?,
-                width: count(cam, &at, "width")?,
+                height: count(cam, &at, "height", MAX_IMAGE_PIXELS)?,
+                width: count(cam, &at, "width", MAX_IMAGE_PIXELS)?,
                 resize,
                 optional,
             };
+            if image
+                .height
+                .checked_mul(image.width)
+                .is_none_or(|n| n > MAX_IMAGE_PIXELS)
+            {
+                return Err(invalid(
+                    &format!("{at}.height"),
+                    format!(
+                        "{}x{} is more than the limit of {MAX_IMAGE_PIXELS} pixels",
+                        image.height, image.width
+                    ),
+                ));
+            }
             if images.iter().any(|c: &ImageSpec| c.key == image.key) {
                 return Err(invalid(
                     &format!("{at}.key"),
@@ -276,10 +291,10 @@ impl PreprocessSpec {
             None | Some(Value::Null) => None,
             Some(s) => {
                 let at = "preprocess.state";
-                let dim = count(s, at, "dim")?;
+                let dim = count(s, at, "dim", MAX_DIM)?;
                 let pad_to = match s.get("pad_to") {
                     None | Some(Value::Null) => dim,
-                    Some(_) => count(s, at, "pad_to")?,
+                    Some(_) => count(s, at, "pad_to", MAX_DIM)?,
                 };
                 if pad_to < dim {
                     return Err(invalid(
@@ -289,7 +304,7 @@ impl PreprocessSpec {
                 }
                 let bins = match s.get("bins") {
                     None | Some(Value::Null) => None,
-                    Some(_) => Some(count(s, at, "bins")?),
+                    Some(_) => Some(count(s, at, "bins", MAX_DIM)?),
                 };
                 let eps = match s.get("eps") {
                     None | Some(Value::Null) => 1e-8,
@@ -368,7 +383,7 @@ impl PreprocessSpec {
         };
         let tokenizer = TokenizerSpec {
             file: string(t, at, "file")?,
-            max_length: count(t, at, "max_length")?,
+            max_length: count(t, at, "max_length", MAX_DIM)?,
             pad_id,
             padding_side,
             tokens: string(t, at, "tokens")?,

@@ -139,11 +139,16 @@ impl Preprocessor {
             .clone()
             .ok_or(PreprocessError::NotDeclared)?;
         let path = dir.join(&spec.tokenizer.file);
+        let tokenizer_err = |reason: String| PreprocessError::Tokenizer {
+            path: path.clone(),
+            reason,
+        };
+        // A regular file of at most MAX_TOKENIZER_BYTES (a FIFO or /dev/zero never ends).
+        let bytes = crate::limits::read_file(&path, crate::limits::MAX_TOKENIZER_BYTES)
+            .map_err(|e| tokenizer_err(e.to_string()))?;
         let mut tokenizer =
-            tokenizers::Tokenizer::from_file(&path).map_err(|e| PreprocessError::Tokenizer {
-                path: path.clone(),
-                reason: e.to_string(),
-            })?;
+            tokenizers::Tokenizer::from_bytes(&bytes).map_err(|e| tokenizer_err(e.to_string()))?;
+        drop(bytes);
         // Padding and truncation are ours (LeRobot pads with the tokenizer's pad id
         // itself): a tokenizer.json that carries its own would change the ids.
         tokenizer.with_padding(None);
@@ -324,6 +329,16 @@ fn fill_image(
             if f.height == 0 || f.width == 0 {
                 return Err(bad(format!("empty frame {}x{}", f.height, f.width)));
             }
+            let pixels = f.height.checked_mul(f.width);
+            if pixels.is_none_or(|p| p > crate::limits::MAX_IMAGE_PIXELS) {
+                return Err(bad(format!(
+                    "{}x{} is more than the limit of {} pixels",
+                    f.height,
+                    f.width,
+                    crate::limits::MAX_IMAGE_PIXELS
+                )));
+            }
+            // At most 3 * MAX_IMAGE_PIXELS: no overflow.
             let expected = f.height * f.width * f.channels;
             if f.data.len() != expected {
                 return Err(bad(format!(

@@ -23,10 +23,19 @@ pub fn normalize_state(spec: &StateSpec, state: &[f32], out: &mut [f32]) {
 pub fn discretize(x: f32, bins: usize) -> i64 {
     let x = x as f64;
     let step = 2.0 / bins as f64;
-    let edges_at_or_below = (0..bins)
-        .take_while(|&i| -1.0 + i as f64 * step <= x)
-        .count();
-    edges_at_or_below as i64 - 1
+    let edge = |i: usize| -1.0 + i as f64 * step;
+    // The edges rise with i (each rounding is monotonic), so the edges at or below `x`
+    // are a prefix: a binary search counts them in log2(bins) steps, whatever `bins` is.
+    let (mut lo, mut hi) = (0usize, bins);
+    while lo < hi {
+        let mid = lo + (hi - lo) / 2;
+        if edge(mid) <= x {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    lo as i64 - 1
 }
 
 /// LeRobot's task cleaning: `task.strip().replace("_", " ").replace("\n", " ")`.
@@ -62,6 +71,26 @@ mod tests {
         assert_eq!(discretize(0.99, 256), 254);
         assert_eq!(discretize(1.0, 256), 255);
         assert_eq!(discretize(7.0, 256), 255);
+    }
+
+    #[test]
+    fn digitize_equals_the_linear_count_and_is_fast_for_many_bins() {
+        let linear = |x: f32, bins: usize| {
+            let step = 2.0 / bins as f64;
+            (0..bins)
+                .take_while(|&i| -1.0 + i as f64 * step <= x as f64)
+                .count() as i64
+                - 1
+        };
+        for bins in [1, 2, 3, 7, 256, 1000] {
+            for k in -300..=300 {
+                let x = k as f32 / 250.0;
+                assert_eq!(discretize(x, bins), linear(x, bins), "{x} {bins}");
+            }
+        }
+        // A cap-sized bin count costs a few steps, not a scan.
+        assert_eq!(discretize(1.0, crate::limits::MAX_DIM), 65_535);
+        assert_eq!(discretize(0.0, 1 << 40), 1 << 39);
     }
 
     #[test]
