@@ -94,6 +94,20 @@ pub enum BackendError {
         /// What came out.
         found: String,
     },
+    /// The engine panicked while loading, optimising or running a graph (e.g. an
+    /// out-of-range index or an allocation it cannot make); the panic was caught and the
+    /// graph's state discarded.
+    #[error("{backend}: {stage} {graph} panicked: {message}")]
+    Panic {
+        /// The backend.
+        backend: &'static str,
+        /// "loading" or "running".
+        stage: &'static str,
+        /// The graph file.
+        graph: PathBuf,
+        /// The panic payload.
+        message: String,
+    },
     /// The engine itself is unavailable (e.g. the ONNX Runtime library is missing).
     #[error("{backend}: {reason}")]
     Unavailable {
@@ -102,6 +116,17 @@ pub enum BackendError {
         /// What is missing and how to install it.
         reason: String,
     },
+}
+
+/// The message of a caught panic's payload (`&str` or `String`; otherwise a placeholder).
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        (*s).to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_string()
+    }
 }
 
 /// A runnable frozen policy: the prefix once per chunk, then the step N times.

@@ -23,6 +23,7 @@ enum Feed {
 
 struct Graph {
     path: PathBuf,
+    plan: Arc<TypedRunnableModel>,
     state: TypedSimpleState,
     feeds: Vec<Feed>,
     output_facts: Vec<TypedFact>,
@@ -60,8 +61,29 @@ fn datum(dtype: ElemType) -> DatumType {
 }
 
 impl Graph {
-    /// Loads `graph`, fixing each input's fact from where it is fed.
+    /// Loads `graph`, fixing each input's fact from where it is fed. A panic of tract's
+    /// parser or optimiser (constant folding of a huge ConstantOfShape, say) becomes
+    /// [`BackendError::Panic`].
     fn load(
+        graph: &PreparedGraph,
+        observation: &[InputSpec],
+        prefix_facts: &[(String, TypedFact)],
+        spec: &BackendSpec,
+    ) -> Result<Self, BackendError> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            Self::load_unguarded(graph, observation, prefix_facts, spec)
+        }))
+        .unwrap_or_else(|payload| {
+            Err(BackendError::Panic {
+                backend: NAME,
+                stage: "loading",
+                graph: graph.path.clone(),
+                message: super::panic_message(payload.as_ref()),
+            })
+        })
+    }
+
+    fn load_unguarded(
         graph: &PreparedGraph,
         observation: &[InputSpec],
         prefix_facts: &[(String, TypedFact)],
@@ -122,20 +144,40 @@ impl Graph {
             .map_err(|e| load_err(graph, e))?;
         let plan = optimized.into_runnable().map_err(|e| load_err(graph, e))?;
         let state = plan.spawn().map_err(|e| load_err(graph, e))?;
+        let plan: Arc<TypedRunnableModel> = plan;
         Ok(Self {
             path: graph.path.clone(),
+            plan,
             state,
             feeds,
             output_facts,
         })
     }
 
+    /// Runs the graph; a panic inside tract (an out-of-range Gather index, a tensor too
+    /// large to allocate) becomes [`BackendError::Panic`] and the state is spawned afresh,
+    /// so the next run starts clean.
     fn run(&mut self, inputs: TVec<TValue>) -> Result<TVec<TValue>, BackendError> {
-        self.state.run(inputs).map_err(|e| BackendError::Run {
-            backend: NAME,
-            graph: self.path.clone(),
-            reason: format!("{e:?}"),
-        })
+        let state = &mut self.state;
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| state.run(inputs))) {
+            Ok(result) => result.map_err(|e| BackendError::Run {
+                backend: NAME,
+                graph: self.path.clone(),
+                reason: format!("{e:?}"),
+            }),
+            Err(payload) => {
+                let message = super::panic_message(payload.as_ref());
+                if let Ok(fresh) = self.plan.spawn() {
+                    self.state = fresh;
+                }
+                Err(BackendError::Panic {
+                    backend: NAME,
+                    stage: "running",
+                    graph: self.path.clone(),
+                    message,
+                })
+            }
+        }
     }
 }
 
@@ -179,7 +221,7 @@ impl TractBackend {
         let count = fact
             .shape
             .as_concrete()
-            .map(|s| s.iter().product::<usize>());
+            .and_then(|s| s.iter().try_fold(1usize, |n, &d| n.checked_mul(d)));
         if fact.datum_type != DatumType::F32 || count != Some(expected) {
             return Err(BackendError::Output {
                 backend: NAME,
