@@ -94,6 +94,9 @@ pub(crate) fn policy_status(e: &PolicyError) -> fp_status {
     match e {
         PolicyError::Manifest(ManifestError::Io { .. })
         | PolicyError::Graph(GraphError::Io { .. }) => fp_status::FP_STATUS_IO,
+        PolicyError::Graph(GraphError::NonFiniteProjection { .. })
+        | PolicyError::NonFiniteOutput { .. } => fp_status::FP_STATUS_NON_FINITE,
+        PolicyError::TokenOutOfVocabulary { .. } => fp_status::FP_STATUS_INVALID_ARGUMENT,
         PolicyError::Manifest(_)
         | PolicyError::Graph(_)
         | PolicyError::ActionProj { .. }

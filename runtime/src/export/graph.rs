@@ -40,6 +40,46 @@ pub enum GraphError {
         /// The name.
         name: String,
     },
+    /// An initializer's external data is unsafe or inconsistent: its `location` leaves the
+    /// model's directory (absolute, `..`, a symlink out of it) or is not a regular file,
+    /// or its `offset`/`length` do not fit the file or the tensor.
+    #[error("{path}: initializer `{tensor}`: external data {reason}")]
+    ExternalData {
+        /// The model file.
+        path: PathBuf,
+        /// The initializer.
+        tensor: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A `ConstantOfShape` or `Range` with constant inputs would create more elements
+    /// than [`crate::limits::MAX_CONSTANT_ELEMENTS`] (the engines fold it while loading).
+    #[error("{path}: node `{node}` ({op}) would create {elements} elements, more than the limit of {cap}")]
+    ConstantTooLarge {
+        /// The model file.
+        path: PathBuf,
+        /// The node's name.
+        node: String,
+        /// Its op.
+        op: String,
+        /// The elements it would create (saturated at u64::MAX).
+        elements: u64,
+        /// The cap.
+        cap: u64,
+    },
+    /// The `W_v` or `b_v` lifted from the step graph (or read from `action_proj`) holds
+    /// NaN or Inf.
+    #[error("{path}: {tensor} holds a non-finite value {value} at flat index {index}")]
+    NonFiniteProjection {
+        /// The step graph (or the projection file).
+        path: PathBuf,
+        /// `W_v` or `b_v`.
+        tensor: &'static str,
+        /// The first bad index.
+        index: usize,
+        /// Its value.
+        value: f32,
+    },
     /// No `d -> A` MatMul/Gemm with initializer weights was found.
     #[error("{path}: no final MatMul/Gemm from width {hidden_dim} to {action_dim} with initializer weights (action_out_proj); name the hidden tensor in `hidden_output` and give `action_proj`")]
     NoActionOutProj {
@@ -78,6 +118,10 @@ pub struct PreparedGraph {
     /// the model, relative to its directory), each once; empty for a self-contained model.
     /// Models over protobuf's 2 GB limit are exported this way.
     pub external_data: Vec<String>,
+    /// Integer graph inputs used as `Gather` indices into an initializer table (token ids
+    /// into an embedding, directly or through Cast/Reshape/Squeeze/Unsqueeze/Flatten),
+    /// with the table's size along the gathered axis: ids must lie in `0..size`.
+    pub vocabularies: Vec<(String, usize)>,
     /// Whether `bytes` differ from the file in what they compute (the step graph was cut
     /// before `action_out_proj`): a backend may load an unchanged graph from `path`.
     pub cut: bool,
@@ -99,12 +143,33 @@ pub struct LiftedProjection {
     pub bias: Vec<f32>,
 }
 
+impl LiftedProjection {
+    /// NaN or Inf in `W_v` or `b_v` (a lifted or read projection) is an error: the flow
+    /// loop would turn every action into NaN.
+    pub fn check_finite(&self, path: &Path) -> Result<(), GraphError> {
+        for (tensor, values) in [("W_v", &self.weight), ("b_v", &self.bias)] {
+            if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(GraphError::NonFiniteProjection {
+                    path: path.to_path_buf(),
+                    tensor,
+                    index,
+                    value,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Reads and decodes an ONNX file.
 pub fn read_model(path: &Path) -> Result<pb::ModelProto, GraphError> {
-    let bytes = std::fs::read(path).map_err(|source| GraphError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes =
+        crate::limits::read_file(path, crate::limits::MAX_ONNX_BYTES).map_err(|source| {
+            GraphError::Io {
+                path: path.to_path_buf(),
+                source,
+            }
+        })?;
     let model = pb::ModelProto::decode(&bytes[..]).map_err(|e| GraphError::Corrupt {
         path: path.to_path_buf(),
         reason: e.to_string(),
@@ -115,7 +180,202 @@ pub fn read_model(path: &Path) -> Result<pb::ModelProto, GraphError> {
             reason: "the model has no graph nodes".to_string(),
         });
     }
+    if let Some(graph) = &model.graph {
+        for t in &graph.initializer {
+            if t.data_location == Some(1) {
+                external_range(t, path)?;
+            }
+        }
+        check_constant_sizes(graph, path)?;
+    }
     Ok(model)
+}
+
+/// The values of a constant tensor (an initializer or a `Constant` node's `value`) as f64,
+/// for the small integer and float tensors that size other tensors.
+fn constant_values(graph: &pb::GraphProto, name: &str) -> Option<Vec<f64>> {
+    let t = graph
+        .initializer
+        .iter()
+        .find(|t| t.name == name)
+        .or_else(|| {
+            graph
+                .node
+                .iter()
+                .find(|n| n.op_type == "Constant" && n.output.first().is_some_and(|o| o == name))
+                .and_then(|n| n.attribute.iter().find(|a| a.name == "value"))
+                .and_then(|a| a.t.as_ref())
+        })?;
+    if t.data_location == Some(1) || t.raw_data.len() > 64 * 8 {
+        return None;
+    }
+    let raw = |size: usize| t.raw_data.chunks_exact(size);
+    Some(match t.data_type {
+        7 if !t.raw_data.is_empty() => raw(8)
+            .map(|b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64)
+            .collect(),
+        7 => t.int64_data.iter().map(|&v| v as f64).collect(),
+        6 if !t.raw_data.is_empty() => raw(4)
+            .map(|b| i32::from_le_bytes(b.try_into().unwrap_or([0; 4])) as f64)
+            .collect(),
+        6 => t.int32_data.iter().map(|&v| v as f64).collect(),
+        1 if !t.raw_data.is_empty() => raw(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap_or([0; 4])) as f64)
+            .collect(),
+        1 => t.float_data.iter().map(|&v| v as f64).collect(),
+        _ => return None,
+    })
+}
+
+/// Refuses a `ConstantOfShape` or `Range` of constant inputs that would create more than
+/// [`crate::limits::MAX_CONSTANT_ELEMENTS`] elements: tract folds them while loading (and
+/// panics, or the process runs out of memory, when they are huge).
+fn check_constant_sizes(graph: &pb::GraphProto, path: &Path) -> Result<(), GraphError> {
+    let cap = crate::limits::MAX_CONSTANT_ELEMENTS;
+    for node in &graph.node {
+        let input = |i: usize| {
+            node.input
+                .get(i)
+                .filter(|s| !s.is_empty())
+                .and_then(|s| constant_values(graph, s))
+        };
+        let elements = match node.op_type.as_str() {
+            "ConstantOfShape" => input(0).map(|dims| {
+                dims.iter()
+                    .try_fold(1u64, |acc, &d| {
+                        if d < 0.0 {
+                            return None;
+                        }
+                        acc.checked_mul(d as u64)
+                    })
+                    .unwrap_or(u64::MAX)
+            }),
+            "Range" => match (input(0), input(1), input(2)) {
+                (Some(start), Some(limit), Some(delta))
+                    if start.len() == 1 && limit.len() == 1 && delta.len() == 1 =>
+                {
+                    let n = ((limit[0] - start[0]) / delta[0]).ceil();
+                    Some(if n.is_nan() || n <= 0.0 {
+                        0
+                    } else if n >= u64::MAX as f64 {
+                        u64::MAX
+                    } else {
+                        n as u64
+                    })
+                }
+                _ => None,
+            },
+            _ => None,
+        };
+        if let Some(elements) = elements.filter(|&n| n > cap) {
+            return Err(GraphError::ConstantTooLarge {
+                path: path.to_path_buf(),
+                node: node.name.clone(),
+                op: node.op_type.clone(),
+                elements,
+                cap,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Bytes per element of an ONNX data type (None for strings and unknown types).
+fn elem_size(data_type: i32) -> Option<u64> {
+    Some(match data_type {
+        2 | 3 | 9 => 1,        // UINT8, INT8, BOOL
+        4 | 5 | 10 | 16 => 2,  // UINT16, INT16, FLOAT16, BFLOAT16
+        1 | 6 | 12 => 4,       // FLOAT, INT32, UINT32
+        7 | 11 | 13 | 14 => 8, // INT64, DOUBLE, UINT64, COMPLEX64
+        15 => 16,              // COMPLEX128
+        _ => return None,
+    })
+}
+
+/// Where an initializer's external data lies: the file (inside the model's directory,
+/// symlinks resolved), the offset and the length, checked against the file's real size and
+/// the tensor's dims before anything is read or allocated.
+fn external_range(t: &pb::TensorProto, path: &Path) -> Result<(PathBuf, u64, u64), GraphError> {
+    use std::path::Component;
+    let bad = |reason: String| GraphError::ExternalData {
+        path: path.to_path_buf(),
+        tensor: t.name.clone(),
+        reason,
+    };
+    let key = |k: &str| {
+        t.external_data
+            .iter()
+            .find(|e| e.key == k)
+            .map(|e| &e.value)
+    };
+    let location = key("location").ok_or_else(|| bad("has no location".into()))?;
+    let number = |k: &str| -> Result<Option<u64>, GraphError> {
+        key(k)
+            .map(|v| {
+                v.parse::<u64>()
+                    .map_err(|_| bad(format!("{k} `{v}` is not a number")))
+            })
+            .transpose()
+    };
+    let offset = number("offset")?.unwrap_or(0);
+    let length = number("length")?;
+    let rel = Path::new(location);
+    if location.is_empty()
+        || rel.is_absolute()
+        || rel
+            .components()
+            .any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        return Err(bad(format!(
+            "location `{location}` must be a relative path inside the model's directory (no `..`, not absolute)"
+        )));
+    }
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| GraphError::Io { path: p, source }
+    };
+    let dir = dir.canonicalize().map_err(io(dir))?;
+    let joined = dir.join(rel);
+    let file = joined.canonicalize().map_err(io(&joined))?;
+    if !file.starts_with(&dir) {
+        return Err(bad(format!(
+            "location `{location}` resolves to {}, outside the model's directory {}",
+            file.display(),
+            dir.display()
+        )));
+    }
+    let meta = std::fs::metadata(&file).map_err(io(&file))?;
+    if !meta.is_file() {
+        return Err(bad(format!("location `{location}` is not a regular file")));
+    }
+    let expected = t
+        .dims
+        .iter()
+        .try_fold(1u64, |acc, &d| acc.checked_mul(u64::try_from(d).ok()?))
+        .ok_or_else(|| bad(format!("dims {:?} are negative or too large", t.dims)))?;
+    let expected = elem_size(t.data_type).and_then(|size| expected.checked_mul(size));
+    let length = match (length, expected) {
+        (Some(l), Some(e)) if l != e => {
+            return Err(bad(format!(
+                "length {l} is not the {e} bytes of dims {:?}",
+                t.dims
+            )))
+        }
+        (Some(l), _) => l,
+        (None, Some(e)) => e,
+        (None, None) => meta.len().saturating_sub(offset),
+    };
+    match offset.checked_add(length) {
+        Some(end) if end <= meta.len() => Ok((file, offset, length)),
+        _ => Err(bad(format!(
+            "offset {offset} + length {length} is past the end of `{location}` ({} bytes)",
+            meta.len()
+        ))),
+    }
 }
 
 /// Reads external data (ONNX `data_location` EXTERNAL: `location`, `offset`, `length`
@@ -127,11 +387,6 @@ fn inline_external_data(
     wanted: impl Fn(&[i64]) -> bool,
 ) -> Result<(), GraphError> {
     use std::io::{Read, Seek, SeekFrom};
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let corrupt = |reason: String| GraphError::Corrupt {
-        path: path.to_path_buf(),
-        reason,
-    };
     let Some(graph) = model.graph.as_mut() else {
         return Ok(());
     };
@@ -139,41 +394,20 @@ fn inline_external_data(
         if t.data_location != Some(1) || !wanted(&t.dims) {
             continue;
         }
-        let key = |k: &str| {
-            t.external_data
-                .iter()
-                .find(|e| e.key == k)
-                .map(|e| e.value.clone())
-        };
-        let location = key("location").ok_or_else(|| {
-            corrupt(format!(
-                "initializer `{}`: external data without a location",
-                t.name
-            ))
-        })?;
-        let number = |k: &str| -> Result<Option<u64>, GraphError> {
-            key(k)
-                .map(|v| {
-                    v.parse::<u64>().map_err(|_| {
-                        corrupt(format!(
-                            "initializer `{}`: external {k} `{v}` is not a number",
-                            t.name
-                        ))
-                    })
-                })
-                .transpose()
-        };
-        let offset = number("offset")?.unwrap_or(0);
-        let elements: i64 = t.dims.iter().product();
-        let length = number("length")?.unwrap_or(elements.max(0) as u64 * 4);
-        let file_path = dir.join(&location);
+        // Checked against the file's real size: `length` never sizes an allocation alone.
+        let (file_path, offset, length) = external_range(t, path)?;
         let io = |source| GraphError::Io {
             path: file_path.clone(),
             source,
         };
-        let mut file = std::fs::File::open(&file_path).map_err(io)?;
+        let (mut file, _) = crate::limits::open_regular(&file_path, u64::MAX).map_err(io)?;
         file.seek(SeekFrom::Start(offset)).map_err(io)?;
-        let mut raw = vec![0u8; length as usize];
+        let len = usize::try_from(length).map_err(|_| GraphError::ExternalData {
+            path: path.to_path_buf(),
+            tensor: t.name.clone(),
+            reason: format!("length {length} does not fit in memory"),
+        })?;
+        let mut raw = vec![0u8; len];
         file.read_exact(&mut raw).map_err(io)?;
         t.raw_data = raw;
         t.data_location = Some(0);
@@ -230,7 +464,9 @@ pub fn prepare_step(
             .ok_or_else(no_proj)?,
     };
     let lifted = if need_projection {
-        Some(lift_projection(graph, &hidden, hidden_dim, action_dim).ok_or_else(no_proj)?)
+        let lifted = lift_projection(graph, &hidden, hidden_dim, action_dim).ok_or_else(no_proj)?;
+        lifted.check_finite(path)?;
+        Some(lifted)
     } else {
         None
     };
@@ -291,7 +527,9 @@ fn finish(path: &Path, model: pb::ModelProto, cut: bool) -> PreparedGraph {
             }
         }
     }
+    let vocabularies = gather_index_inputs(&graph, &initializers);
     PreparedGraph {
+        vocabularies,
         path: path.to_path_buf(),
         outputs: graph.output.iter().map(|o| o.name.clone()).collect(),
         inputs,
@@ -299,6 +537,72 @@ fn finish(path: &Path, model: pb::ModelProto, cut: bool) -> PreparedGraph {
         external_data,
         cut,
     }
+}
+
+/// The graph inputs whose values index a `Gather` on an initializer table (directly or
+/// through value-preserving ops), with the table's size along the gathered axis; the
+/// smallest when an input indexes several tables.
+fn gather_index_inputs(
+    graph: &pb::GraphProto,
+    initializers: &HashSet<&str>,
+) -> Vec<(String, usize)> {
+    let inputs: HashSet<&str> = graph
+        .input
+        .iter()
+        .map(|i| i.name.as_str())
+        .filter(|n| !initializers.contains(n))
+        .collect();
+    // The node writing each tensor.
+    let writer: std::collections::HashMap<&str, &pb::NodeProto> = graph
+        .node
+        .iter()
+        .flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n)))
+        .collect();
+    let mut found: Vec<(String, usize)> = Vec::new();
+    for node in graph.node.iter().filter(|n| n.op_type == "Gather") {
+        let (Some(table), Some(indices)) = (node.input.first(), node.input.get(1)) else {
+            continue;
+        };
+        let Some(t) = graph.initializer.iter().find(|t| &t.name == table) else {
+            continue;
+        };
+        let rank = t.dims.len() as i64;
+        let axis = int_attr(node, "axis", 0);
+        let axis = if axis < 0 { axis + rank } else { axis };
+        let Some(size) = usize::try_from(axis)
+            .ok()
+            .and_then(|a| t.dims.get(a))
+            .and_then(|&d| usize::try_from(d).ok())
+        else {
+            continue;
+        };
+        // Walk back through ops that keep the values (at most a few hops).
+        let mut name = indices.as_str();
+        for _ in 0..8 {
+            match writer.get(name) {
+                Some(n)
+                    if matches!(
+                        n.op_type.as_str(),
+                        "Cast" | "Reshape" | "Squeeze" | "Unsqueeze" | "Flatten" | "Identity"
+                    ) =>
+                {
+                    match n.input.first() {
+                        Some(i) => name = i,
+                        None => break,
+                    }
+                }
+                _ => break,
+            }
+        }
+        if !inputs.contains(name) {
+            continue;
+        }
+        match found.iter_mut().find(|(n, _)| n == name) {
+            Some(entry) => entry.1 = entry.1.min(size),
+            None => found.push((name.to_string(), size)),
+        }
+    }
+    found
 }
 
 fn float_value_info(name: &str) -> pb::ValueInfoProto {
@@ -410,7 +714,7 @@ fn initializer(graph: &pb::GraphProto, name: &str) -> Option<(Vec<usize>, Vec<f3
     } else {
         t.float_data.clone()
     };
-    (values.len() == dims.iter().product::<usize>()).then_some((dims, values))
+    (Some(values.len()) == crate::limits::elements(&dims, usize::MAX)).then_some((dims, values))
 }
 
 fn float_attr(node: &pb::NodeProto, name: &str, default: f32) -> f32 {

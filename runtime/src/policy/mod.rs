@@ -99,6 +99,28 @@ pub enum PolicyError {
         /// Whether it held NaN/Inf.
         non_finite: bool,
     },
+    /// An integer observation tensor that indexes an embedding table (token ids) holds
+    /// an id outside the table: the graph would index out of range.
+    #[error("observation tensor `{input}`: token id {id} at position {position} is outside the vocabulary of {vocab}")]
+    TokenOutOfVocabulary {
+        /// The observation tensor.
+        input: String,
+        /// The id.
+        id: i64,
+        /// Its flat index.
+        position: usize,
+        /// The table's size: ids must lie in `0..vocab`.
+        vocab: usize,
+    },
+    /// The chunk's final actions hold NaN or Inf (a graph that outputs NaN, or finite but
+    /// huge hidden states or weights that overflow): nothing is returned as OK.
+    #[error("the chunk's actions hold a non-finite value {value} at flat index {index} (the policy graph or its weights overflow)")]
+    NonFiniteOutput {
+        /// The first bad index of the normalised `x` `[H, A]`.
+        index: usize,
+        /// Its value.
+        value: f32,
+    },
     /// The backend failed.
     #[error(transparent)]
     Backend(#[from] BackendError),
@@ -187,6 +209,8 @@ pub struct Policy {
     hidden: Vec<f32>,
     patched: Vec<f32>,
     velocity: Vec<f32>,
+    /// Token-id tensors and their vocabulary sizes.
+    vocabularies: Vec<(String, usize)>,
 }
 
 impl std::fmt::Debug for Policy {
@@ -210,6 +234,9 @@ pub struct PolicyExport {
     pub spec: BackendSpec,
     /// `W_v` `[A, d]` and `b_v` `[A]`.
     pub projection: LiftedProjection,
+    /// Observation tensors of token ids and their vocabulary sizes (from the graphs'
+    /// `Gather`s on embedding tables): checked before every inference.
+    pub vocabularies: Vec<(String, usize)>,
 }
 
 impl PolicyExport {
@@ -279,6 +306,19 @@ impl PolicyExport {
                 });
             }
         }
+        // Token ids index embedding tables: the observation inputs the graph that takes
+        // the observation gathers with (the prefix, or the step without one).
+        let mut vocabularies: Vec<(String, usize)> = Vec::new();
+        let observed = prefix.as_ref().unwrap_or(&step);
+        for (name, size) in &observed.vocabularies {
+            let integer = manifest
+                .observation
+                .iter()
+                .any(|o| &o.name == name && matches!(o.dtype, ElemType::I64 | ElemType::I32));
+            if integer {
+                vocabularies.push((name.clone(), *size));
+            }
+        }
         let spec = BackendSpec {
             prefix,
             step,
@@ -294,8 +334,39 @@ impl PolicyExport {
             dir: dir.to_path_buf(),
             spec,
             projection,
+            vocabularies,
         })
     }
+}
+
+/// Every token id must index its embedding table: `0 <= id < vocab`.
+fn check_tokens(
+    vocabularies: &[(String, usize)],
+    observation: &Observation,
+) -> Result<(), PolicyError> {
+    for (name, vocab) in vocabularies {
+        let Some(t) = observation.get(name) else {
+            continue;
+        };
+        let bad = |id: i64| id < 0 || id as u64 >= *vocab as u64;
+        let found = match &t.data {
+            TensorData::I64(v) => v.iter().position(|&id| bad(id)).map(|i| (i, v[i])),
+            TensorData::I32(v) => v
+                .iter()
+                .position(|&id| bad(id as i64))
+                .map(|i| (i, v[i] as i64)),
+            _ => None,
+        };
+        if let Some((position, id)) = found {
+            return Err(PolicyError::TokenOutOfVocabulary {
+                input: name.clone(),
+                id,
+                position,
+                vocab: *vocab,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// A declared static shape must equal the expected one (symbolic dims pass).
@@ -333,7 +404,8 @@ fn read_action_proj(path: &Path, a: usize, d: usize) -> Result<LiftedProjection,
         path: path.to_path_buf(),
         reason,
     };
-    let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+    let bytes = crate::limits::read_file(path, crate::limits::MAX_TENSOR_FILE_BYTES)
+        .map_err(|e| err(e.to_string()))?;
     let file = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| err(format!("not valid safetensors: {e}")))?;
     let take = |name: &str, shape: &[usize]| -> Result<Vec<f32>, PolicyError> {
@@ -346,7 +418,21 @@ fn read_action_proj(path: &Path, a: usize, d: usize) -> Result<LiftedProjection,
                 view.shape()
             )));
         }
-        crate::reb::decode_weights(name, view.dtype(), view.data()).map_err(|e| err(e.to_string()))
+        crate::reb::decode_weights(name, view.dtype(), view.data()).map_err(|e| match e {
+            crate::reb::LoadError::NonFinite { index, value, .. } => {
+                PolicyError::Graph(GraphError::NonFiniteProjection {
+                    path: path.to_path_buf(),
+                    tensor: if name.ends_with("weight") {
+                        "W_v"
+                    } else {
+                        "b_v"
+                    },
+                    index,
+                    value,
+                })
+            }
+            e => err(e.to_string()),
+        })
     };
     Ok(LiftedProjection {
         weight: take("action_proj.weight", &[a, d])?,
@@ -383,6 +469,7 @@ impl Policy {
             hidden: vec![0.0; h * d],
             patched: vec![0.0; h * d],
             velocity: vec![0.0; h * a],
+            vocabularies: export.vocabularies,
             manifest: export.manifest,
             dir: export.dir,
             backend,
@@ -457,6 +544,7 @@ impl Policy {
         let m = &self.manifest;
         let (h, a, d, n) = (m.horizon, m.action_dim, m.hidden_dim, m.num_steps);
         observation.check(&m.observation)?;
+        check_tokens(&self.vocabularies, observation)?;
         if let Some(p) = patcher.as_deref() {
             let dims = p.reb().dims();
             if dims.hidden_dim != d {
@@ -531,6 +619,11 @@ impl Policy {
             timings.patches.push(began.elapsed());
         }
 
+        // One pass over the final x: a NaN/Inf from the graph or an overflow in the loop
+        // is an error, never OK (the unnormalisation keeps finite values finite).
+        if let Some((index, &value)) = self.x.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(PolicyError::NonFiniteOutput { index, value });
+        }
         let robot = &m.robot_action_dims;
         chunk.robot_dims = robot.len();
         chunk.actions.clear();
@@ -582,6 +675,7 @@ impl Policy {
     /// reuses its outputs).
     pub fn run_prefix(&mut self, observation: &Observation) -> Result<(), PolicyError> {
         observation.check(&self.manifest.observation)?;
+        check_tokens(&self.vocabularies, observation)?;
         self.backend.run_prefix(observation)?;
         Ok(())
     }
@@ -610,7 +704,86 @@ impl Policy {
                 found: hidden_out.len(),
             });
         }
+        if self.manifest.prefix.is_none() {
+            // The step graph takes the observation itself.
+            check_tokens(&self.vocabularies, observation)?;
+        }
         self.backend.run_step(observation, x_t, t, hidden_out)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::status::{fp_status, policy_status};
+
+    #[test]
+    fn the_new_errors_map_to_their_statuses() {
+        let token = PolicyError::TokenOutOfVocabulary {
+            input: "lang_tokens".into(),
+            id: 300,
+            position: 2,
+            vocab: 256,
+        };
+        assert_eq!(policy_status(&token), fp_status::FP_STATUS_INVALID_ARGUMENT);
+        assert_eq!(
+            token.to_string(),
+            "observation tensor `lang_tokens`: token id 300 at position 2 is outside the vocabulary of 256"
+        );
+        let nan = PolicyError::NonFiniteOutput {
+            index: 0,
+            value: f32::NAN,
+        };
+        assert_eq!(policy_status(&nan), fp_status::FP_STATUS_NON_FINITE);
+        let w_v = PolicyError::Graph(GraphError::NonFiniteProjection {
+            path: "step.onnx".into(),
+            tensor: "W_v",
+            index: 3,
+            value: f32::INFINITY,
+        });
+        assert_eq!(policy_status(&w_v), fp_status::FP_STATUS_NON_FINITE);
+        let panic = PolicyError::Backend(BackendError::Panic {
+            backend: "tract",
+            stage: "running",
+            graph: "step.onnx".into(),
+            message: "index out of bounds".into(),
+        });
+        assert_eq!(policy_status(&panic), fp_status::FP_STATUS_BACKEND);
+        let external = PolicyError::Graph(GraphError::ExternalData {
+            path: "step.onnx".into(),
+            tensor: "w".into(),
+            reason: "location `../x` must be relative".into(),
+        });
+        assert_eq!(
+            policy_status(&external),
+            fp_status::FP_STATUS_INVALID_FORMAT
+        );
+    }
+
+    #[test]
+    fn check_tokens_names_the_first_bad_id() {
+        let obs = Observation {
+            tensors: vec![InputTensor {
+                name: "ids".into(),
+                shape: vec![1, 3],
+                data: TensorData::I32(vec![0, 9, 10]),
+            }],
+        };
+        let vocab = [("ids".to_string(), 10)];
+        let e = check_tokens(&vocab, &obs).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                PolicyError::TokenOutOfVocabulary {
+                    id: 10,
+                    position: 2,
+                    vocab: 10,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(check_tokens(&[("ids".to_string(), 11)], &obs).is_ok());
     }
 }
