@@ -317,8 +317,48 @@ fn trainer(args: &[OsString]) -> Result<(), String> {
     Err(format!("{}: {error}", binary.display()))
 }
 
+/// The arguments, or the exit of a usage error: contract 0's one line on stderr
+/// (`failpatch: error: MESSAGE (see failpatch --help)`, the first paragraph of clap's
+/// message joined into one line, or the error kind where clap gives none) and status 2;
+/// `--help` and `--version` print as clap prints them and exit 0.
+fn parse_args() -> Result<Cli, ExitCode> {
+    Cli::try_parse().map_err(|e| {
+        use clap::error::ErrorKind;
+        if !e.use_stderr() {
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+        let message = match e.kind() {
+            ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand | ErrorKind::MissingSubcommand => {
+                "a command is required".to_string()
+            }
+            kind => {
+                let rendered = e.render().to_string();
+                let paragraph: Vec<&str> = rendered
+                    .lines()
+                    .map(str::trim)
+                    .skip_while(|l| l.is_empty())
+                    .take_while(|l| !l.is_empty())
+                    .collect();
+                let joined = paragraph.join(" ");
+                let joined = joined.trim_start_matches("error:").trim();
+                if joined.is_empty() {
+                    kind.to_string()
+                } else {
+                    joined.to_string()
+                }
+            }
+        };
+        eprintln!("failpatch: error: {message} (see failpatch --help)");
+        ExitCode::from(2)
+    })
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match parse_args() {
+        Ok(cli) => cli,
+        Err(code) => return code,
+    };
     let result = match cli.command {
         Command::Trainer(args) => trainer(&args),
         Command::Demo {
@@ -469,11 +509,24 @@ fn init_logging() {
 /// An 8-bit PNG as (height, width, channels, HWC bytes); 16-bit samples are cut to 8 and
 /// palettes expanded, other layouts keep their channel count (RGBA is 4).
 fn read_png(path: &Path) -> Result<(usize, usize, usize, Vec<u8>), String> {
+    use failpatch::limits::{open_regular, MAX_IMAGE_PIXELS, MAX_PNG_BYTES};
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-    let file = std::fs::File::open(path).map_err(|e| err(&e))?;
+    // A regular file of at most MAX_PNG_BYTES (not a FIFO or /dev/zero).
+    let (file, _) = open_regular(path, MAX_PNG_BYTES).map_err(|e| err(&e))?;
     let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = decoder.read_info().map_err(|e| err(&e))?;
+    // The pixel cap from the header, before anything is decompressed (a 1.2 MB PNG can
+    // inflate to gigabytes).
+    let (width, height) = (reader.info().width as usize, reader.info().height as usize);
+    if width
+        .checked_mul(height)
+        .is_none_or(|p| p > MAX_IMAGE_PIXELS)
+    {
+        return Err(err(&format!(
+            "{width}x{height} is more than the limit of {MAX_IMAGE_PIXELS} pixels"
+        )));
+    }
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| err(&"the image is too large"))?;

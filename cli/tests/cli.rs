@@ -614,3 +614,184 @@ fn run_from_raw_inputs_equals_run_on_lerobots_preprocessed_tensors() {
     let o = run_bad(&v1_dir, Some(&image_arg), &state_arg);
     assert_fails_with(&o, "declares no `preprocess` stage");
 }
+
+/// Runs failpatch, killing it after `secs` (a regression that blocks on an input file
+/// fails the test instead of hanging it).
+fn failpatch_within(args: &[&str], secs: u64) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_failpatch"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run failpatch");
+    let started = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > std::time::Duration::from_secs(secs) {
+            child.kill().unwrap();
+            let o = child.wait_with_output().unwrap();
+            panic!(
+                "failpatch {args:?} still running after {secs} s: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn mkfifo(p: &Path) {
+    let c = std::ffi::CString::new(path(p)).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+}
+
+/// Contract 0: a usage error is one line on stderr and status 2; --help still prints.
+#[test]
+fn usage_errors_are_one_line_with_status_2() {
+    for args in [
+        &["patch", "--no-such-flag"][..],
+        &["init-reb", "--out", "x", "--experts", "many"],
+        &["patch", "--reb", "r"],
+        &["no-such-command-at-all", "--x"],
+        &[],
+    ] {
+        let o = failpatch(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        if args.first() == Some(&"no-such-command-at-all") {
+            // An external (trainer) command: its own one-line error, status 1.
+            assert_eq!(err.lines().count(), 1, "{args:?}: {err:?}");
+            continue;
+        }
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(
+            err.lines().count(),
+            1,
+            "{args:?}: one line on stderr: {err:?}"
+        );
+        assert!(err.starts_with("failpatch: error: "), "{args:?}: {err:?}");
+    }
+    let err = String::from_utf8_lossy(&failpatch(&["patch", "--no-such-flag"]).stderr).into_owned();
+    assert!(err.contains("--no-such-flag"), "{err}");
+    let err = String::from_utf8_lossy(
+        &failpatch(&["init-reb", "--out", "x", "--experts", "many"]).stderr,
+    )
+    .into_owned();
+    assert!(err.contains("many") && err.contains("--experts"), "{err}");
+    let err = String::from_utf8_lossy(&failpatch(&["patch", "--reb", "r"]).stderr).into_owned();
+    assert!(err.contains("--hidden") && err.contains("--out"), "{err}");
+    let o = failpatch(&["--help"]);
+    assert!(o.status.success() && stdout(&o).contains("Usage"));
+    let o = failpatch(&["--version"]);
+    assert!(o.status.success() && stdout(&o).contains(env!("CARGO_PKG_VERSION")));
+}
+
+/// Input files that never end (/dev/zero, a FIFO) and absurd shapes are refused in one
+/// line, quickly.
+#[test]
+fn endless_input_files_and_absurd_shapes_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let reb = dir.path().join("reb");
+    assert!(failpatch(&[
+        "init-reb",
+        "--out",
+        path(&reb),
+        "--hidden-dim",
+        "16",
+        "--expert-dim",
+        "8",
+        "--experts",
+        "1"
+    ])
+    .status
+    .success());
+    let out = dir.path().join("out");
+    let fifo = dir.path().join("fifo");
+    mkfifo(&fifo);
+    for hidden in ["/dev/zero", path(&fifo)] {
+        let o = failpatch_within(
+            &[
+                "patch",
+                "--reb",
+                path(&reb),
+                "--hidden",
+                hidden,
+                "--out",
+                path(&out),
+            ],
+            20,
+        );
+        assert_fails_with(&o, "not a regular file");
+    }
+    // 96 bytes declaring [2^40, 0]: refused before any buffer is sized from it.
+    let hidden = dir.path().join("h");
+    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1 << 40, 0], &[])
+        .unwrap();
+    safetensors::serialize_to_file([("action_hidden", view)], None, &hidden).unwrap();
+    let o = failpatch_within(
+        &[
+            "patch",
+            "--reb",
+            path(&reb),
+            "--hidden",
+            path(&hidden),
+            "--out",
+            path(&out),
+        ],
+        20,
+    );
+    assert_fails_with(&o, "1099511627776");
+    assert!(!out.exists());
+}
+
+/// A PNG whose header declares 20000 x 19500 pixels (1.17 GB decompressed) is refused from
+/// the header, and a FIFO as a frame does not block.
+#[test]
+fn png_frames_over_the_pixel_cap_or_not_regular_files_are_refused() {
+    use failpatch_testkit::lerobot_fixture::write_raw_test_policy;
+    let dir = tempfile::tempdir().unwrap();
+    let policy = dir.path().join("policy");
+    let case = write_raw_test_policy(&policy, 0).unwrap();
+    let big = dir.path().join("big.png");
+    {
+        let mut enc = png::Encoder::new(std::fs::File::create(&big).unwrap(), 20_000, 19_500);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().unwrap();
+        // A little compressed data: the decoder must not get that far.
+        w.write_chunk(
+            png::chunk::IDAT,
+            &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01],
+        )
+        .unwrap();
+    }
+    let fifo = dir.path().join("frame.png");
+    mkfifo(&fifo);
+    let state: Vec<String> = case.state.iter().map(|v| v.to_string()).collect();
+    let state = state.join(",");
+    let out = dir.path().join("out");
+    for (frame, needle) in [
+        (
+            &big,
+            "20000x19500 is more than the limit of 67108864 pixels",
+        ),
+        (&fifo, "not a regular file"),
+    ] {
+        let image = format!("{}={}", case.camera, path(frame));
+        let o = failpatch_within(
+            &[
+                "run",
+                "--policy",
+                path(&policy),
+                "--image",
+                &image,
+                "--state",
+                &state,
+                "--task",
+                &case.task,
+                "--out",
+                path(&out),
+            ],
+            60,
+        );
+        assert_fails_with(&o, needle);
+    }
+}
