@@ -47,8 +47,8 @@ pub enum TensorFileError {
         expected: String,
     },
     /// A tensor's shape has a dimension or an element count over the cap
-    /// ([`crate::limits::MAX_TENSOR_ELEMENTS`]).
-    #[error("{path}: tensor `{name}` has shape {shape:?}: each dimension and the element count must be at most {cap}")]
+    /// ([`crate::limits::MAX_TENSOR_ELEMENTS`]), or no elements at all.
+    #[error("{path}: tensor `{name}` has shape {shape:?}: it must hold values, and each dimension and the element count must be at most {cap}")]
     TooLarge {
         /// The file.
         path: PathBuf,
@@ -97,7 +97,10 @@ pub fn read_f32(path: &Path, name: &str) -> Result<F32Tensor, TensorFileError> {
     })?;
     // Every dimension and the element count are capped (a `[2^40, 0]` tensor holds no
     // bytes, but whoever sizes buffers from its shape would allocate 2^40 rows).
-    if crate::limits::elements(view.shape(), crate::limits::MAX_TENSOR_ELEMENTS).is_none() {
+    // An empty tensor's shape is backed by no bytes at all: refused too, so every size read
+    // from a tensor file is bounded by the bytes the file really holds.
+    let elements = crate::limits::elements(view.shape(), crate::limits::MAX_TENSOR_ELEMENTS);
+    if elements.is_none_or(|n| n == 0) {
         return Err(TensorFileError::TooLarge {
             path: path.to_path_buf(),
             name: name.to_string(),

@@ -55,17 +55,28 @@ fn a_tensor_file_declaring_2_to_the_40_rows_is_refused() {
         matches!(&e, TensorFileError::TooLarge { shape, .. } if shape[0] == 1 << 40),
         "{e}"
     );
-    // A plain over-cap element count too: [2^14, 2^13, 0] is fine, [2^15, 2^14, 0] is not
-    // (the running product passes 2^28 before the zero).
-    let view = TensorView::new(Dtype::F32, vec![1 << 14, 1 << 13, 0], &[]).unwrap();
+    // Any empty tensor: its shape is backed by no bytes ([2^28, 0] would still size a
+    // 2^28-row patcher).
+    for shape in [vec![1 << 28, 0], vec![0, 16], vec![0]] {
+        let view = TensorView::new(Dtype::F32, shape.clone(), &[]).unwrap();
+        safetensors::serialize_to_file([("action_hidden", view)], None, &path).unwrap();
+        assert!(
+            matches!(
+                tensor_file::read_f32(&path, "action_hidden"),
+                Err(TensorFileError::TooLarge { .. })
+            ),
+            "{shape:?}"
+        );
+    }
+    // A small tensor with its values still reads.
+    let view = TensorView::new(Dtype::F32, vec![1, 1], &[0, 0, 128, 63]).unwrap();
     safetensors::serialize_to_file([("action_hidden", view)], None, &path).unwrap();
-    assert!(tensor_file::read_f32(&path, "action_hidden").is_ok());
-    let view = TensorView::new(Dtype::F32, vec![1 << 15, 1 << 14, 0], &[]).unwrap();
-    safetensors::serialize_to_file([("action_hidden", view)], None, &path).unwrap();
-    assert!(matches!(
-        tensor_file::read_f32(&path, "action_hidden"),
-        Err(TensorFileError::TooLarge { .. })
-    ));
+    assert_eq!(
+        tensor_file::read_f32(&path, "action_hidden")
+            .unwrap()
+            .values,
+        [1.0]
+    );
 }
 
 #[test]
