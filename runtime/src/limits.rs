@@ -12,6 +12,9 @@ use std::path::{Path, PathBuf};
 
 /// Largest tensor file (`patch --hidden`, `run --noise`, observation files): 1 GiB.
 pub const MAX_TENSOR_FILE_BYTES: u64 = 1 << 30;
+/// The largest REB file (contract 1): the paper's REB is 69 MB in f32; K = 15 experts of
+/// d = 4096 and d_e = 4096 in f32 are 3 GB.
+pub const MAX_REB_BYTES: u64 = 4 << 30;
 /// Most elements of one tensor read from a file, and most in one dimension: 2^28.
 pub const MAX_TENSOR_ELEMENTS: usize = 1 << 28;
 /// Largest `policy.json`: 16 MiB.

@@ -96,6 +96,9 @@ fn dev_zero_and_fifos_are_refused_as_input_files() {
         let p = path.clone();
         let e = within(10, move || Observation::load(&p, &[])).unwrap_err();
         assert!(e.to_string().contains("not a regular file"), "{e}");
+        let p = path.clone();
+        let e = within(10, move || failpatch::Reb::load(&p)).unwrap_err();
+        assert!(e.to_string().contains("not a regular file"), "REB: {e}");
     }
 }
 

@@ -145,10 +145,15 @@ impl Reb {
     /// Loads a REB from a safetensors file (contract 1).
     pub fn load(path: impl AsRef<Path>) -> Result<Self, LoadError> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| LoadError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        // A regular file of at most MAX_REB_BYTES: `/dev/zero` or a FIFO is refused, not
+        // read forever.
+        let bytes =
+            crate::limits::read_file(path, crate::limits::MAX_REB_BYTES).map_err(|source| {
+                LoadError::Io {
+                    path: path.to_path_buf(),
+                    source,
+                }
+            })?;
         Self::from_bytes(&bytes)
     }
 
