@@ -656,6 +656,12 @@ const char *fp_version(void);
 uint32_t fp_abi_version(void);
 
 /**
+ * The name of a status code, e.g. "FP_STATUS_IO" (static storage; "FP_STATUS_(unknown)"
+ * for a value this library does not define).
+ */
+const char *fp_status_name(int32_t status);
+
+/**
  * The message of the last failed call on this thread (NUL-terminated, valid until the
  * next failing call on this thread; "" when none failed).
  */

@@ -81,22 +81,7 @@ inline constexpr nothrow_t nothrow{};
 
 /// The name of a status code, e.g. "FP_STATUS_IO" (static storage).
 inline const char *status_name(fp_status code) noexcept {
-  switch (code) {
-    case FP_STATUS_OK: return "FP_STATUS_OK";
-    case FP_STATUS_NULL_POINTER: return "FP_STATUS_NULL_POINTER";
-    case FP_STATUS_INVALID_ARGUMENT: return "FP_STATUS_INVALID_ARGUMENT";
-    case FP_STATUS_IO: return "FP_STATUS_IO";
-    case FP_STATUS_INVALID_FORMAT: return "FP_STATUS_INVALID_FORMAT";
-    case FP_STATUS_SHAPE_MISMATCH: return "FP_STATUS_SHAPE_MISMATCH";
-    case FP_STATUS_NON_FINITE: return "FP_STATUS_NON_FINITE";
-    case FP_STATUS_BACKEND: return "FP_STATUS_BACKEND";
-    case FP_STATUS_TIMEOUT: return "FP_STATUS_TIMEOUT";
-    case FP_STATUS_PANIC: return "FP_STATUS_PANIC";
-    case FP_STATUS_UNAVAILABLE: return "FP_STATUS_UNAVAILABLE";
-    case FP_STATUS_PERMISSION: return "FP_STATUS_PERMISSION";
-    case FP_STATUS_BUSY: return "FP_STATUS_BUSY";
-  }
-  return "FP_STATUS_(unknown)";
+  return fp_status_name(static_cast<int32_t>(code));
 }
 
 /// The result of a non-throwing operation: a code and, on failure, a message that is

@@ -959,7 +959,7 @@ fn worker_loop(
                 status: crate::status::fp_status::FP_STATUS_PANIC,
                 message: format!(
                     "the inference panicked (a bug: please report it): {}",
-                    panic_message(&*panic)
+                    crate::backend::panic_message(&*panic)
                 ),
             }),
         };
@@ -995,13 +995,4 @@ fn worker_loop(
             spare = recycled.try_recv().ok();
         }
     }
-}
-
-/// The text of a panic's payload (a `&str` or `String` message), or a placeholder.
-pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
-    payload
-        .downcast_ref::<&str>()
-        .copied()
-        .or_else(|| payload.downcast_ref::<String>().map(String::as_str))
-        .unwrap_or("(no message)")
 }

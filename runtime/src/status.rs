@@ -43,9 +43,10 @@ pub enum fp_status {
 }
 
 impl fp_status {
-    /// The status with this numeric value (as carried in a `PatchResponse`); an unknown
-    /// value reads as `FP_STATUS_INVALID_FORMAT` (a response this build cannot interpret).
-    pub fn from_code(code: i32) -> fp_status {
+    /// Every status, in value order (a status added to the enum must be added here: the
+    /// exhaustive `name` and the tests against this list and the C++/Python tables
+    /// catch a miss).
+    pub const ALL: [fp_status; 13] = {
         use fp_status::*;
         [
             FP_STATUS_OK,
@@ -62,12 +63,43 @@ impl fp_status {
             FP_STATUS_PERMISSION,
             FP_STATUS_BUSY,
         ]
-        .into_iter()
-        .find(|s| *s as i32 == code)
-        .unwrap_or(FP_STATUS_INVALID_FORMAT)
+    };
+
+    /// The status with this numeric value (as carried in a `PatchResponse`); an unknown
+    /// value reads as `FP_STATUS_INVALID_FORMAT` (a response this build cannot interpret).
+    pub fn from_code(code: i32) -> fp_status {
+        Self::ALL
+            .into_iter()
+            .find(|s| *s as i32 == code)
+            .unwrap_or(fp_status::FP_STATUS_INVALID_FORMAT)
+    }
+
+    /// The status's name, e.g. `c"FP_STATUS_IO"` (`fp_status_name()` in C).
+    pub fn name(self) -> &'static std::ffi::CStr {
+        use fp_status::*;
+        match self {
+            FP_STATUS_OK => c"FP_STATUS_OK",
+            FP_STATUS_NULL_POINTER => c"FP_STATUS_NULL_POINTER",
+            FP_STATUS_INVALID_ARGUMENT => c"FP_STATUS_INVALID_ARGUMENT",
+            FP_STATUS_IO => c"FP_STATUS_IO",
+            FP_STATUS_INVALID_FORMAT => c"FP_STATUS_INVALID_FORMAT",
+            FP_STATUS_SHAPE_MISMATCH => c"FP_STATUS_SHAPE_MISMATCH",
+            FP_STATUS_NON_FINITE => c"FP_STATUS_NON_FINITE",
+            FP_STATUS_BACKEND => c"FP_STATUS_BACKEND",
+            FP_STATUS_TIMEOUT => c"FP_STATUS_TIMEOUT",
+            FP_STATUS_PANIC => c"FP_STATUS_PANIC",
+            FP_STATUS_UNAVAILABLE => c"FP_STATUS_UNAVAILABLE",
+            FP_STATUS_PERMISSION => c"FP_STATUS_PERMISSION",
+            FP_STATUS_BUSY => c"FP_STATUS_BUSY",
+        }
     }
 }
 
+
+// Every mapping below is exhaustive (no wildcard arm over an error enum): a new error
+// variant does not compile until it has been given a status.
+
+/// The status of a REB load error.
 pub(crate) fn load_status(e: &LoadError) -> fp_status {
     match e {
         LoadError::Io { .. } => fp_status::FP_STATUS_IO,
@@ -75,7 +107,16 @@ pub(crate) fn load_status(e: &LoadError) -> fp_status {
         LoadError::WrongShape { .. } | LoadError::ExpertCount { .. } => {
             fp_status::FP_STATUS_SHAPE_MISMATCH
         }
-        _ => fp_status::FP_STATUS_INVALID_FORMAT,
+        LoadError::Truncated(_)
+        | LoadError::HeaderLargerThanFile { .. }
+        | LoadError::InvalidHeader(_)
+        | LoadError::MissingMetadata { .. }
+        | LoadError::WrongFormat { .. }
+        | LoadError::WrongVersion { .. }
+        | LoadError::InvalidMetadata { .. }
+        | LoadError::MissingTensor { .. }
+        | LoadError::UnexpectedTensor { .. }
+        | LoadError::UnsupportedDtype { .. } => fp_status::FP_STATUS_INVALID_FORMAT,
     }
 }
 
@@ -88,7 +129,10 @@ pub fn patch_status(e: &PatchError) -> fp_status {
         PatchError::NoActionProjection | PatchError::RowsOutOfRange { .. } => {
             fp_status::FP_STATUS_INVALID_ARGUMENT
         }
-        _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
+        PatchError::WidthMismatch { .. }
+        | PatchError::HiddenLength { .. }
+        | PatchError::ActionLength { .. }
+        | PatchError::HiddenOutLength { .. } => fp_status::FP_STATUS_SHAPE_MISMATCH,
     }
 }
 
@@ -112,12 +156,23 @@ pub fn policy_status(e: &PolicyError) -> fp_status {
         PolicyError::Observation(ObservationError::NonFinite { .. }) => {
             fp_status::FP_STATUS_NON_FINITE
         }
+        PolicyError::Observation(
+            ObservationError::File { .. }
+            | ObservationError::Missing { .. }
+            | ObservationError::Mismatch { .. },
+        ) => fp_status::FP_STATUS_SHAPE_MISMATCH,
         PolicyError::Noise {
             non_finite: true, ..
         } => fp_status::FP_STATUS_NON_FINITE,
+        PolicyError::Noise {
+            non_finite: false, ..
+        }
+        | PolicyError::InputShape { .. }
+        | PolicyError::RebMismatch { .. }
+        | PolicyError::PatcherTooSmall { .. }
+        | PolicyError::HiddenBuffer { .. } => fp_status::FP_STATUS_SHAPE_MISMATCH,
         PolicyError::Patch { source, .. } => patch_status(source),
         PolicyError::Patcher(_) => fp_status::FP_STATUS_INVALID_ARGUMENT,
-        _ => fp_status::FP_STATUS_SHAPE_MISMATCH,
     }
 }
 
@@ -142,5 +197,23 @@ pub(crate) fn rt_status(e: &RtError) -> fp_status {
         RtError::NotPermitted { .. } => fp_status::FP_STATUS_PERMISSION,
         RtError::Invalid(_) => fp_status::FP_STATUS_INVALID_ARGUMENT,
         RtError::Os { .. } | RtError::Unsupported(_) => fp_status::FP_STATUS_UNAVAILABLE,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fp_status;
+
+    #[test]
+    fn all_lists_every_value_once_in_order_with_its_name() {
+        for (i, s) in fp_status::ALL.iter().enumerate() {
+            assert_eq!(*s as i32, i as i32);
+            assert_eq!(fp_status::from_code(i as i32), *s);
+            assert_eq!(s.name().to_str().unwrap(), format!("{s:?}"));
+        }
+        assert_eq!(
+            fp_status::from_code(fp_status::ALL.len() as i32),
+            fp_status::FP_STATUS_INVALID_FORMAT
+        );
     }
 }

@@ -46,3 +46,29 @@ fn the_checked_in_header_matches_a_fresh_generation() {
         );
     }
 }
+
+/// The status tables that are not generated: the Python client's (it does not load
+/// libfailpatch) must name every `fp_status` value as the library does.
+#[test]
+fn the_python_status_table_matches_the_library() {
+    use failpatch::status::fp_status;
+    let crate_dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let py = std::fs::read_to_string(crate_dir.join("../python/failpatch/shm.py")).unwrap();
+    let start = py.find("STATUS_NAMES = {").expect("STATUS_NAMES in shm.py");
+    let table = &py[start..start + py[start..].find('}').unwrap()];
+    let entries: Vec<(i32, String)> = table
+        .lines()
+        .filter_map(|l| {
+            let (code, name) = l.trim().trim_end_matches(',').split_once(": ")?;
+            Some((code.parse().ok()?, name.trim_matches('"').to_string()))
+        })
+        .collect();
+    let want: Vec<(i32, String)> = fp_status::ALL
+        .iter()
+        .map(|s| (*s as i32, s.name().to_str().unwrap().to_string()))
+        .collect();
+    assert_eq!(entries, want, "python/failpatch/shm.py STATUS_NAMES");
+    // The C++ wrapper's names come from the library itself.
+    let hpp = std::fs::read_to_string(crate_dir.join("../include/failpatch.hpp")).unwrap();
+    assert!(hpp.contains("return fp_status_name(static_cast<int32_t>(code));"));
+}

@@ -193,6 +193,11 @@ void test_version() {
         "a default Status is OK");
   CHECK(std::strcmp(fp::status_name(FP_STATUS_PERMISSION), "FP_STATUS_PERMISSION") == 0, "%s",
         fp::status_name(FP_STATUS_PERMISSION));
+  CHECK(std::strcmp(fp::status_name(FP_STATUS_BUSY), "FP_STATUS_BUSY") == 0, "%s",
+        fp::status_name(FP_STATUS_BUSY));
+  CHECK(std::strcmp(fp_status_name(-1), "FP_STATUS_(unknown)") == 0 &&
+            std::strcmp(fp_status_name(1000), "FP_STATUS_(unknown)") == 0,
+        "an undefined status value has a name too");
 #if FAILPATCH_HPP_EXCEPTIONS
   fp::check_abi();  // does not throw
 #endif

@@ -82,26 +82,27 @@ fn fail_static(status: fp_status, message: &'static CStr) -> fp_status {
 
 /// What an `extern "C"` function returns when its body panicked.
 trait Boundary {
-    fn panicked() -> Self;
+    fn panicked(message: &str) -> Self;
 }
 
 impl Boundary for fp_status {
-    fn panicked() -> Self {
+    fn panicked(message: &str) -> Self {
         fail(
             fp_status::FP_STATUS_PANIC,
-            "a panic was caught inside failpatch (a bug: please report it)",
+            format!("a panic was caught inside failpatch (a bug: please report it): {message}"),
         )
     }
 }
 
 impl Boundary for () {
-    fn panicked() {}
+    fn panicked(_: &str) {}
 }
 
 /// The one panic boundary: runs an `extern "C"` body and turns a panic into the return
 /// type's panic value (`FP_STATUS_PANIC` with a message; nothing for `void`).
 fn boundary<T: Boundary>(body: impl FnOnce() -> T) -> T {
-    catch_unwind(AssertUnwindSafe(body)).unwrap_or_else(|_| T::panicked())
+    catch_unwind(AssertUnwindSafe(body))
+        .unwrap_or_else(|payload| T::panicked(&crate::backend::panic_message(&*payload)))
 }
 
 /// Runs a body that returns `Result<(), fp_status>` (so it can use `?` on checks that
@@ -336,6 +337,16 @@ pub extern "C" fn fp_version() -> *const c_char {
 #[no_mangle]
 pub extern "C" fn fp_abi_version() -> u32 {
     FP_ABI_VERSION
+}
+
+/// The name of a status code, e.g. "FP_STATUS_IO" (static storage; "FP_STATUS_(unknown)"
+/// for a value this library does not define).
+#[no_mangle]
+pub extern "C" fn fp_status_name(status: i32) -> *const c_char {
+    match fp_status::ALL.get(status as usize) {
+        Some(s) if status >= 0 => s.name().as_ptr(),
+        _ => c"FP_STATUS_(unknown)".as_ptr(),
+    }
 }
 
 /// The message of the last failed call on this thread (NUL-terminated, valid until the
