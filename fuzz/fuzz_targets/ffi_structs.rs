@@ -1,0 +1,8 @@
+#![no_main]
+// See fuzz_common::harness::ffi_structs for what this target covers.
+libfuzzer_sys::fuzz_target!(
+    init: fuzz_common::seeds::maybe_write("ffi_structs"),
+    |data: &[u8]| {
+        fuzz_common::common::report(&fuzz_common::harness::ffi_structs(data));
+    }
+);
