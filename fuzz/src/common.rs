@@ -307,3 +307,11 @@ pub fn report<T: std::fmt::Debug, E: std::fmt::Debug>(outcome: &Result<T, E>) {
         eprintln!("outcome: {outcome:?}");
     }
 }
+
+/// With `FAILPATCH_FUZZ_SKIP_KNOWN` set (scripts/fuzz.sh --skip-known), inputs that only
+/// reproduce an already-reported finding return early, so a run explores past it. The
+/// regression test never sets it.
+pub fn skip_known() -> bool {
+    static SKIP: OnceLock<bool> = OnceLock::new();
+    *SKIP.get_or_init(|| std::env::var_os("FAILPATCH_FUZZ_SKIP_KNOWN").is_some())
+}

@@ -223,18 +223,65 @@ fn onnx_dir() -> &'static Path {
     })
 }
 
+/// Where bit 4 of the flags points an external initializer (byte 12 picks one).
+const EXTERNAL_LOCATIONS: [&str; 6] = [
+    "ext.bin",
+    "missing.bin",
+    "../onnx/ext.bin",
+    "/dev/zero",
+    ".",
+    "../../../../../../etc/hostname",
+];
+
 /// ONNX decode / cut / external data. Layout: byte 0 `d` (1..=256), byte 1 `A`
 /// (1..=256), byte 2 flags (bit 0 need_projection, bit 1 name the hidden output: the
-/// first output of node `byte 3`), then the model bytes.
+/// first output of node `byte 3`; bits 2-4: structure-aware overrides of every external
+/// initializer's `length` (u64 at bytes 4..12, as the string protobuf carries),
+/// `offset` (the same u64 modulo 2^20), `location` (byte 12 picks from
+/// [`EXTERNAL_LOCATIONS`])), then the model bytes (from byte 13).
 pub fn onnx_graph(data: &[u8]) -> Outcome {
     let mut b = Bytes::new(data);
     let d = b.u8() as usize + 1;
     let a = b.u8() as usize + 1;
     let flags = b.u8();
     let node = b.u8() as usize;
+    let number = b.u64();
+    let which = b.u8() as usize % EXTERNAL_LOCATIONS.len();
     let path = onnx_dir().join("step.onnx");
     std::fs::write(&path, b.rest()).map_err(|e| e.to_string())?;
-    let model = graph::read_model(&path).map_err(|e| e.to_string())?;
+    let mut model = graph::read_model(&path).map_err(|e| e.to_string())?;
+    let mut escapes = false;
+    if flags & 0x1c != 0 {
+        if let Some(g) = model.graph.as_mut() {
+            for t in &mut g.initializer {
+                if t.data_location != Some(1) {
+                    continue;
+                }
+                for e in &mut t.external_data {
+                    match e.key.as_str() {
+                        "length" if flags & 4 != 0 => e.value = number.to_string(),
+                        "offset" if flags & 8 != 0 => e.value = (number % (1 << 20)).to_string(),
+                        "location" if flags & 16 != 0 => {
+                            e.value = EXTERNAL_LOCATIONS[which].to_string()
+                        }
+                        _ => {}
+                    }
+                }
+            }
+        }
+    }
+    // Contract 2: external data lives in the policy directory. A location that is
+    // absolute or climbs out of it must be refused, not opened.
+    if let Some(g) = model.graph.as_ref() {
+        for t in g.initializer.iter().filter(|t| t.data_location == Some(1)) {
+            for e in t.external_data.iter().filter(|e| e.key == "location") {
+                let p = Path::new(&e.value);
+                if p.is_absolute() || p.components().any(|c| c == std::path::Component::ParentDir) {
+                    escapes = true;
+                }
+            }
+        }
+    }
     let whole = graph::prepare(&path, model.clone());
     let mut rewritten = model.clone();
     graph::cumsum_in_int32(&mut rewritten);
@@ -253,6 +300,9 @@ pub fn onnx_graph(data: &[u8]) -> Outcome {
         flags & 1 != 0,
     )
     .map_err(|e| e.to_string())?;
+    if escapes && lifted.is_some() {
+        panic!("external data outside the policy directory was read into the step graph");
+    }
     if let Some(p) = &lifted {
         if p.weight.len() != a * d || p.bias.len() != a {
             panic!(
@@ -696,6 +746,9 @@ fn ffi_patcher_options(b: &mut Bytes<'_>) -> Outcome {
             opts.threads %= 5;
         }
         opts.struct_size = size;
+        if crate::common::skip_known() && opts.max_rows > 1 << 20 {
+            return Err("skipped: known finding (max_rows unchecked)".into());
+        }
     }
     let mut patcher = std::ptr::null_mut();
     let s = unsafe {
@@ -754,6 +807,9 @@ fn ffi_patcher_new(b: &mut Bytes<'_>) -> Outcome {
         0..=239 => (raw % 1000) as usize,
         _ => raw as usize,
     };
+    if crate::common::skip_known() && max_rows > 1 << 20 {
+        return Err("skipped: known finding (fp_patcher_new max_rows unchecked)".into());
+    }
     let mut patcher = std::ptr::null_mut();
     let s = unsafe { c::fp_patcher_new(c_reb(), max_rows, &mut patcher) };
     status_ok("fp_patcher_new", s)?;

@@ -109,12 +109,15 @@ pub fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
         "onnx_graph" => {
             let head = |d: u8, a: u8, flags: u8, node: u8, model: Vec<u8>| {
                 let mut v = vec![d - 1, a - 1, flags, node];
+                v.extend(256u64.to_le_bytes()); // the override number
+                v.push(0); // the override location
                 v.extend(model);
                 v
             };
             add("matmul-add.bin", head(16, 4, 1, 0, tiny_step(false, false)));
             add("matmul-add-hidden-named.bin", head(16, 4, 3, 0, tiny_step(false, false)));
             add("external-weight.bin", head(16, 4, 1, 0, tiny_step(true, false)));
+            add("external-overrides.bin", head(16, 4, 1 | 4 | 8 | 16, 0, tiny_step(true, false)));
             add("cast-cumsum.bin", head(16, 4, 0, 1, tiny_step(false, true)));
             add("reb-export.bin", head(16, 4, 0, 0, reb_onnx()));
         }

@@ -1,0 +1,166 @@
+//! The fuzz targets' findings (fuzz/, scripts/fuzz.sh; issue 30) as ordinary tests on
+//! stable: every file under fuzz/regressions/<target>/ goes through exactly the harness
+//! the fuzzer ran (fuzz/src/harness.rs, included here), which must refuse it with a typed
+//! error: no panic, no abort, no hang, no unbounded allocation.
+//!
+//! Each input runs in a child process (this test binary, re-run on just that test) with
+//! its address space capped at 4 GiB and a 60 s limit, so that an abort or a hang fails
+//! that one test instead of the whole binary, and an allocation sized by a hostile
+//! number fails fast instead of paging.
+
+#[path = "../fuzz/src/common.rs"]
+#[allow(dead_code)]
+mod common;
+#[path = "../fuzz/src/harness.rs"]
+#[allow(dead_code)]
+mod harness;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const CHILD: &str = "FAILPATCH_FUZZ_REGRESSION";
+
+fn regressions() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions")
+}
+
+fn harness_of(target: &str) -> fn(&[u8]) -> harness::Outcome {
+    match target {
+        "reb_load" => harness::reb_load,
+        "manifest" => harness::manifest,
+        "preprocess_spec" => harness::preprocess_spec,
+        "onnx_graph" => harness::onnx_graph,
+        "tensor_files" => harness::tensor_files,
+        "png_camera" => harness::png_camera,
+        "tokenizer_task" => harness::tokenizer_task,
+        "wire_request" => harness::wire_request,
+        "ffi_structs" => harness::ffi_structs,
+        "plugin_entry" => harness::plugin_entry,
+        other => panic!("no fuzz target {other}"),
+    }
+}
+
+/// Runs `fuzz/regressions/<target>/<name>` through the target's harness in a child and
+/// asserts a typed error.
+fn check(test: &str, target: &str, name: &str) {
+    let file = regressions().join(target).join(name);
+    let key = format!("{target}/{name}");
+    if std::env::var(CHILD).as_deref() == Ok(key.as_str()) {
+        let bytes = std::fs::read(&file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+        let outcome = harness_of(target)(&bytes);
+        eprintln!("{key}: {outcome:?}");
+        assert!(outcome.is_err(), "{key} was accepted: {outcome:?}");
+        return;
+    }
+    assert!(file.is_file(), "{} is missing", file.display());
+    let exe = std::env::current_exe().expect("test binary");
+    let mut child = Command::new("sh")
+        .arg("-c")
+        .arg("ulimit -v 4194304 2>/dev/null; exec \"$0\" \"$@\"")
+        .arg(&exe)
+        .args([test, "--exact", "--nocapture", "--test-threads=1"])
+        .env(CHILD, &key)
+        .env("RUST_BACKTRACE", "0")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn the child test");
+    let start = Instant::now();
+    let limit = Duration::from_secs(60);
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break Some(status);
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let output = child.wait_with_output().expect("child output");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let tail: String = {
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(25)..].join("\n")
+    };
+    match status {
+        None => panic!("{key}: no answer within {limit:?} (a hang)\n{tail}"),
+        Some(s) if s.success() => {}
+        Some(s) => panic!("{key}: the harness failed ({s}): a panic, an abort or an error accepted as OK\n{tail}"),
+    }
+}
+
+macro_rules! regression {
+    ($($(#[$meta:meta])* $test:ident: $target:literal / $name:literal;)*) => {
+        $(
+            $(#[$meta])*
+            #[test]
+            fn $test() {
+                check(stringify!($test), $target, $name);
+            }
+        )*
+
+        /// Every file under fuzz/regressions/ has its test above.
+        #[test]
+        fn every_regression_file_has_a_test() {
+            let known: Vec<String> = vec![$(format!("{}/{}", $target, $name)),*];
+            let mut missing = Vec::new();
+            if let Ok(targets) = std::fs::read_dir(regressions()) {
+                for t in targets.flatten() {
+                    if !t.path().is_dir() {
+                        continue;
+                    }
+                    for f in std::fs::read_dir(t.path()).expect("read a regression dir").flatten() {
+                        let key = format!(
+                            "{}/{}",
+                            t.file_name().to_string_lossy(),
+                            f.file_name().to_string_lossy()
+                        );
+                        if !known.contains(&key) {
+                            missing.push(key);
+                        }
+                    }
+                }
+            }
+            assert!(missing.is_empty(), "regression inputs without a test: {missing:?}");
+        }
+    };
+}
+
+regression! {
+    // fails until fixed: fp_patcher_new(reb, 1 << 62): `f32_rows * width` overflows in
+    // Patcher::with_options (runtime/src/reb/patcher.rs:365), a panic caught as
+    // FP_STATUS_PANIC (release builds without overflow checks wrap and succeed).
+    ffi_patcher_new_max_rows_2p62: "ffi_structs" / "patcher-new-max-rows-2p62";
+    // fails until fixed: fp_patcher_new(reb, 1 << 40) allocates 128 TiB of scratch in
+    // Patcher::with_options (runtime/src/reb/patcher.rs:365, then 376-380): the process
+    // aborts.
+    ffi_patcher_new_max_rows_2p40: "ffi_structs" / "patcher-new-max-rows-2p40";
+    // fails until fixed: manifest `num_steps` 10^9 is accepted; Chunk::for_manifest
+    // (runtime/src/policy/mod.rs:137-151) reserves 10^9 routes/probs/timings (abort).
+    manifest_num_steps_1e9: "manifest" / "num-steps-1e9.json";
+    // fails until fixed: `observation.x.shape` [2^32, 2^32]: InputSpec::len's product
+    // overflows (runtime/src/export/manifest.rs:81), a panic (wraps in release).
+    manifest_shape_product_overflow: "manifest" / "shape-product-overflow.json";
+    // fails until fixed: `observation.x.shape` [2^40] is accepted; Observation::zeros
+    // (runtime/src/export/observation.rs:136-151) allocates 4 TiB (abort).
+    manifest_shape_2p40: "manifest" / "shape-2p40.json";
+    // fails until fixed: `horizon` 2^40 is accepted; Chunk::for_manifest reserves
+    // horizon * robot dims (runtime/src/policy/mod.rs:137-151, abort).
+    manifest_horizon_2p40: "manifest" / "horizon-2p40.json";
+    // fails until fixed: a plugin's finite but huge hidden states (3e38) give +-inf
+    // actions returned as OK (runtime/src/policy/mod.rs:526-530: W_v and the flow update
+    // are never checked for finiteness).
+    plugin_huge_hidden_3e38: "plugin_entry" / "huge-hidden-3e38";
+    // fails until fixed: a 114-byte PNG declaring 3 x 16777215 16-bit pixels makes the
+    // CLI's read_png allocate ~38 GB (cli/src/main.rs:480, no pixel cap). The harness
+    // mirrors read_png (private to the binary): move it, with its cap, somewhere public
+    // and point harness::read_png_bytes at it.
+    png_huge_dimensions: "png_camera" / "huge-dimensions-114b";
+}
