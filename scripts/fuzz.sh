@@ -7,6 +7,8 @@
 #   --seconds N   time per target (default 120)
 #   --seeds       regenerate the checked-in seed corpus (fuzz/corpus/<target>/) first
 #   --no-build    use the binaries already built
+#   --skip-known  skip inputs that only reproduce findings already reported (see
+#                 fuzz/README.md), so that a run explores past them
 #   TARGET...     default: every target (`cargo fuzz list`)
 #
 # Installs the nightly toolchain and cargo-fuzz when missing. Targets are built with
@@ -16,7 +18,8 @@
 # collects every finding rather than stopping at the first. The checked-in corpus is
 # copied into fuzz/target/corpus-work/<target>/ (the working corpus grows there, not in
 # git); findings land in fuzz/artifacts/<target>/ (crash-*, oom-*, timeout-*), logs in
-# fuzz/target/fuzz-logs/<target>.log. Minimise a finding with
+# fuzz/target/fuzz-logs/<target>.log. fuzz/dict/<target>.dict, when present, is passed as
+# -dict (JSON keys and edge-case numbers for the JSON-based parsers). Minimise a finding with
 #   cd fuzz && cargo +nightly fuzz tmin TARGET artifacts/TARGET/crash-...
 # and keep it as fuzz/regressions/TARGET/NAME (tests/fuzz_regressions.rs runs those on
 # stable).
@@ -33,7 +36,8 @@ while [ $# -gt 0 ]; do
         --seconds=*) seconds="${1#*=}"; shift ;;
         --seeds) seeds=1; shift ;;
         --no-build) build=0; shift ;;
-        -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --skip-known) export FAILPATCH_FUZZ_SKIP_KNOWN=1; shift ;;
+        -h|--help) sed -n '2,27p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         -*) echo "fuzz.sh: unknown option $1" >&2; exit 2 ;;
         *) targets+=("$1"); shift ;;
     esac
@@ -71,13 +75,15 @@ for t in "${targets[@]}"; do
     corpus="$root/fuzz/corpus/$t"
     if [ "$seeds" = 1 ] || [ -z "$(ls -A "$corpus" 2>/dev/null)" ]; then
         rm -rf "$corpus"
-        FAILPATCH_FUZZ_SEEDS="$corpus" "$bin" >/dev/null 2>&1 ||
+        ASAN_OPTIONS=detect_leaks=0 FAILPATCH_FUZZ_SEEDS="$corpus" "$bin" >/dev/null 2>&1 ||
             { echo "fuzz.sh: seed generation for $t failed" >&2; exit 1; }
     fi
     work="$root/fuzz/target/corpus-work/$t"
     mkdir -p "$work" "$root/fuzz/artifacts/$t"
     cp -n "$corpus"/* "$work"/ 2>/dev/null || true
     log="$logs/$t.log"
+    dict=()
+    [ -f "$root/fuzz/dict/$t.dict" ] && dict=(-dict="$root/fuzz/dict/$t.dict")
     before=$(ls "$root/fuzz/artifacts/$t" | wc -l)
     start=$(date +%s)
     # The fork-mode parent stops after -max_total_time; `timeout` is a backstop.
@@ -85,7 +91,7 @@ for t in "${targets[@]}"; do
     timeout --kill-after=30 $((seconds + 120)) nice -n 10 "$bin" \
         -max_total_time="$seconds" -rss_limit_mb=2048 -malloc_limit_mb=1024 -timeout=10 \
         -fork=1 -ignore_crashes=1 -ignore_ooms=1 -ignore_timeouts=1 \
-        -artifact_prefix="$root/fuzz/artifacts/$t/" -print_final_stats=1 \
+        -artifact_prefix="$root/fuzz/artifacts/$t/" -print_final_stats=1 "${dict[@]}" \
         "$work" >"$log" 2>&1
     rc=$?
     set -e

@@ -85,9 +85,22 @@ fn check(test: &str, target: &str, name: &str) {
         String::from_utf8_lossy(&output.stdout),
         String::from_utf8_lossy(&output.stderr)
     );
+    // The child's own messages: its panic (and the line after it), an allocation
+    // failure, the outcome it printed.
     let tail: String = {
         let lines: Vec<&str> = text.lines().collect();
-        lines[lines.len().saturating_sub(25)..].join("\n")
+        let mut keep = Vec::new();
+        for (i, l) in lines.iter().enumerate() {
+            if l.contains("panicked at") {
+                keep.push(*l);
+                if let Some(next) = lines.get(i + 1) {
+                    keep.push(next);
+                }
+            } else if l.contains("memory allocation") || l.starts_with(&format!("{key}:")) {
+                keep.push(*l);
+            }
+        }
+        keep.join("\n")
     };
     match status {
         None => panic!("{key}: no answer within {limit:?} (a hang)\n{tail}"),
@@ -163,4 +176,42 @@ regression! {
     // mirrors read_png (private to the binary): move it, with its cap, somewhere public
     // and point harness::read_png_bytes at it.
     png_huge_dimensions: "png_camera" / "huge-dimensions-114b";
+    // fails until fixed: a REB whose router.proj.weight is 3e38 (finite) loads; the
+    // router's logits overflow and the probabilities are NaN, returned as OK with a
+    // silent Null route (runtime/src/reb/patcher.rs route(), no finiteness check on
+    // the probabilities; runtime/src/reb/load.rs accepts any finite weight).
+    reb_router_weights_3e38: "reb_load" / "router-weights-3e38.reb";
+    // fails until fixed: experts.1.down.weight 3e38: Expert(1)'s v is NaN, returned
+    // as OK (runtime/src/reb/patcher.rs patch(): the final Z' and v are not checked).
+    reb_expert_down_3e38: "reb_load" / "expert-down-3e38.reb";
+    // fails until fixed: action_proj.weight 3e38: v = +-inf, returned as OK (same).
+    reb_action_proj_3e38: "reb_load" / "action-proj-3e38.reb";
+    // fails until fixed: preprocess.state.pad_to 10^9 is accepted; Preprocessor::new
+    // allocates it (runtime/src/preprocess/mod.rs:161; no cap in
+    // runtime/src/export/preprocess_spec.rs count()).
+    preprocess_pad_to_1e9: "preprocess_spec" / "pad-to-1e9.json";
+    // fails until fixed: preprocess.state.bins 10^12 is accepted; every prompt loops
+    // 10^12 times in prompt::discretize (runtime/src/preprocess/prompt.rs:27): a hang.
+    preprocess_bins_1e12: "preprocess_spec" / "bins-1e12.json";
+    // fails until fixed: preprocess.tokenizer.file "/dev/zero" (absolute, outside the
+    // policy directory) is read until memory runs out (runtime/src/preprocess/mod.rs:136-143,
+    // Tokenizer::from_file on dir.join(file)).
+    preprocess_tokenizer_dev_zero: "preprocess_spec" / "tokenizer-dev-zero.json";
+    // fails until fixed: a wire request of one row of finite 3e38 values is patched
+    // and answered with NaN v and status 0 (runtime/src/reb/patcher.rs patch(): no
+    // check of the final v/Z'; the sidecar, runtime/src/shm/sidecar.rs answer(),
+    // sends it as OK).
+    wire_huge_finite_payload: "wire_request" / "huge-finite-payload";
+    // fails until fixed: the 96-byte hidden file of shape [2^40, 0] of issue 30: `failpatch
+    // patch` sizes its patcher from the shape (cli/src/main.rs:745-752 ->
+    // Patcher::with_options, runtime/src/reb/patcher.rs:365): 2^40 rows of scratch, abort.
+    tensor_hidden_2p40x0: "tensor_files" / "hidden-2p40x0.safetensors";
+    // fails until fixed: an external-data `length` of 10^13 is allocated before
+    // anything is read (runtime/src/export/graph.rs:176, `vec![0u8; length as usize]`,
+    // no cap and no check against the file's size): abort.
+    onnx_external_length_1e13: "onnx_graph" / "external-length-1e13.bin";
+    // fails until fixed: an external-data `location` of ../../../../../../etc/hostname is
+    // opened (runtime/src/export/graph.rs:169, `dir.join(&location)` unchecked): it must
+    // be refused as outside the policy directory.
+    onnx_external_location_escapes: "onnx_graph" / "external-location-escapes.bin";
 }

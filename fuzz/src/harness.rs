@@ -156,7 +156,7 @@ pub fn preprocess_spec(data: &[u8]) -> Outcome {
         .map_err(|e| e.to_string())?;
     assert_eq!(direct, spec, "PreprocessSpec::from_json disagrees with Manifest");
     let dir = &raw_policy().dir;
-    let mut pre = Preprocessor::new(dir, &m).map_err(|e| e.to_string())?;
+    let mut pre = Preprocessor::new(dir, &m).map_err(no_oom)?;
     // Raw inputs as a robot would give them: one mid-grey frame per required camera at
     // the model size (capped), the state at its q01..q99 midpoint, a short task.
     let frames_data: Vec<(String, usize, usize, Vec<u8>)> = spec
@@ -193,6 +193,17 @@ pub fn preprocess_spec(data: &[u8]) -> Outcome {
     let observation = pre.observation(&raw).map_err(|e| e.to_string())?;
     check_observation(&observation);
     Ok(format!("{} tensors", observation.tensors.len()))
+}
+
+/// A typed error, unless it says the reader ran out of memory: a file read without a
+/// size cap (under the regression test's 4 GiB address-space cap, `/dev/zero` ends as
+/// "out of memory" instead of exhausting the machine).
+fn no_oom(e: impl std::fmt::Display) -> String {
+    let e = e.to_string();
+    if e.contains("out of memory") || e.contains("memory allocation") {
+        panic!("unbounded read: {e}");
+    }
+    e
 }
 
 fn check_observation(observation: &Observation) {
@@ -291,18 +302,26 @@ pub fn onnx_graph(data: &[u8]) -> Outcome {
             nodes.get(node % nodes.len().max(1))?.output.first().cloned()
         })
         .flatten();
-    let (step, hidden, lifted) = graph::prepare_step(
+    let result = graph::prepare_step(
         &path,
         rewritten,
         hidden_name.as_deref(),
         d,
         a,
         flags & 1 != 0,
-    )
-    .map_err(|e| e.to_string())?;
-    if escapes && lifted.is_some() {
-        panic!("external data outside the policy directory was read into the step graph");
+    );
+    if escapes {
+        match &result {
+            Ok((_, _, Some(_))) => {
+                panic!("external data outside the policy directory was read into the step graph")
+            }
+            Err(graph::GraphError::Io { path, .. }) => {
+                panic!("external data outside the policy directory was opened: {}", path.display())
+            }
+            _ => {}
+        }
     }
+    let (step, hidden, lifted) = result.map_err(|e| e.to_string())?;
     if let Some(p) = &lifted {
         if p.weight.len() != a * d || p.bias.len() != a {
             panic!(
@@ -333,6 +352,7 @@ pub fn tensor_files(data: &[u8]) -> Outcome {
     let path = dir.join("input.safetensors");
     std::fs::write(&path, data).map_err(|e| e.to_string())?;
     let mut out = Vec::new();
+    let mut patched = false;
     for name in ["action_hidden", "noise", "x"] {
         match failpatch::tensor_file::read_f32(&path, name) {
             Ok(t) => {
@@ -345,6 +365,11 @@ pub fn tensor_files(data: &[u8]) -> Outcome {
                     t.values.len()
                 );
                 out.push(format!("{name} {:?}", t.shape));
+                if name == "action_hidden" {
+                    let r = cli_patch(&t);
+                    patched |= r == "patched";
+                    out.push(r);
+                }
             }
             Err(e) => out.push(format!("{name}: {e}")),
         }
@@ -375,10 +400,43 @@ pub fn tensor_files(data: &[u8]) -> Outcome {
         }
     }
     let summary = out.join("; ");
-    if accepted || out.iter().any(|s| s.ends_with(']')) {
+    // Accepted: an observation loaded, or the hidden file was patched.
+    if accepted || patched {
         Ok(summary)
     } else {
         Err(summary)
+    }
+}
+
+/// What `failpatch patch --hidden FILE` does with the tensor (cli/src/main.rs, `patch`):
+/// rows and width from its shape, a patcher of that many rows, one patch, outputs sized
+/// from the shape; an OK answer must be finite.
+fn cli_patch(t: &failpatch::tensor_file::F32Tensor) -> String {
+    let (rows, dim) = match t.shape[..] {
+        [h, d] | [1, h, d] => (h, d),
+        _ => return "shape not [H, d]".into(),
+    };
+    let reb = small_reb();
+    let a = reb.dims().action_dim;
+    let options = PatcherOptions {
+        max_rows: rows.max(1),
+        ..PatcherOptions::default()
+    };
+    let mut patcher = match Patcher::with_options(reb, options) {
+        Ok(p) => p,
+        Err(e) => return e.to_string(),
+    };
+    let mut patched = vec![0.0; rows * dim];
+    let mut action = vec![0.0; rows * a];
+    match patcher.patch(&t.values, rows, dim, Some(&mut action[..]), Some(&mut patched)) {
+        Ok(_) => {
+            if t.values.iter().all(|x| x.is_finite()) {
+                assert_finite("patch of the hidden file: v", &action);
+                assert_finite("patch of the hidden file: Z'", &patched);
+            }
+            "patched".into()
+        }
+        Err(e) => e.to_string(),
     }
 }
 
@@ -531,7 +589,7 @@ pub fn tokenizer_task(data: &[u8]) -> Outcome {
     let observation = if mode & 2 != 0 {
         let dir = tokenizer_dir();
         std::fs::write(dir.join("tokenizer.json"), b.rest()).map_err(|e| e.to_string())?;
-        let mut pre = Preprocessor::new(dir, raw_manifest()).map_err(|e| e.to_string())?;
+        let mut pre = Preprocessor::new(dir, raw_manifest()).map_err(no_oom)?;
         let raw = RawObservation {
             frames: std::slice::from_ref(&frame),
             state: Some(&state),
