@@ -105,7 +105,9 @@ fn check(test: &str, target: &str, name: &str) {
     match status {
         None => panic!("{key}: no answer within {limit:?} (a hang)\n{tail}"),
         Some(s) if s.success() => {}
-        Some(s) => panic!("{key}: the harness failed ({s}): a panic, an abort or an error accepted as OK\n{tail}"),
+        Some(s) => panic!(
+            "{key}: the harness failed ({s}): a panic, an abort or an error accepted as OK\n{tail}"
+        ),
     }
 }
 

@@ -6,8 +6,6 @@
 //! (../tests/fuzz_regressions.rs) call the same entry points with the same inputs; the
 //! harness bodies live here in [`harness`] so that both use one copy.
 
-
-
 use failpatch::reb::InitOptions;
 use failpatch::reb::WeightDtype;
 use std::path::{Path, PathBuf};
@@ -199,8 +197,10 @@ pub fn repo_root() -> PathBuf {
 
 extern "C" {
     fn dlopen(filename: *const std::ffi::c_char, flag: std::ffi::c_int) -> *mut std::ffi::c_void;
-    fn dlsym(handle: *mut std::ffi::c_void, symbol: *const std::ffi::c_char)
-        -> *mut std::ffi::c_void;
+    fn dlsym(
+        handle: *mut std::ffi::c_void,
+        symbol: *const std::ffi::c_char,
+    ) -> *mut std::ffi::c_void;
 }
 
 type SetFn = unsafe extern "C" fn(*const u8, usize);
@@ -213,7 +213,9 @@ fn fuzz_plugin() -> &'static (PathBuf, usize) {
         let root = repo_root();
         let out = scratch_dir().join("libfuzz_plugin.so");
         let output = std::process::Command::new("gcc")
-            .args(["-std=c11", "-O1", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC", "-I"])
+            .args([
+                "-std=c11", "-O1", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC", "-I",
+            ])
             .arg(root.join("include"))
             .arg(root.join("fuzz/plugin/fuzz_plugin.c"))
             .arg("-o")
@@ -291,7 +293,11 @@ pub fn plugin_entry(data: &[u8]) -> Result<String, String> {
     let backend = PluginBackend::new(library, spec, "fuzz").map_err(|e| e.to_string())?;
     let mut policy = failpatch::policy::Policy::with_backend(export.clone(), Box::new(backend));
     let chunk = policy
-        .infer(plugin_observation(), failpatch::policy::Noise::Seed(1), None)
+        .infer(
+            plugin_observation(),
+            failpatch::policy::Noise::Seed(1),
+            None,
+        )
         .map_err(|e| e.to_string())?;
     if values_finite {
         assert_finite("plugin chunk actions", &chunk.actions);

@@ -8,9 +8,7 @@
 //! and `Err` with the typed error's message when it was refused: the regression test
 //! asserts the latter.
 
-use crate::common::{
-    assert_finite, raw_policy, scratch_sub, small_reb, small_reb_path, Bytes,
-};
+use crate::common::{assert_finite, raw_policy, scratch_sub, small_reb, small_reb_path, Bytes};
 use failpatch::backend::BackendKind;
 use failpatch::export::graph;
 use failpatch::export::{Manifest, Observation, PreprocessSpec, TensorData};
@@ -89,12 +87,8 @@ pub fn reb_load(data: &[u8]) -> Outcome {
             }
         };
         let what = format!("REB patch ({route_mode:?}, {precision:?})");
-        let r = patch_checked(&mut patcher, &hidden, rows, d, a, &what);
-        if r.is_err() {
-            // A typed error on a finite input (e.g. NonFinite output): refused.
-            return r;
-        }
-        last = r;
+        // A typed error on a finite input (e.g. NonFinite output): refused.
+        last = Ok(patch_checked(&mut patcher, &hidden, rows, d, a, &what)?);
     }
     last
 }
@@ -154,7 +148,10 @@ pub fn preprocess_spec(data: &[u8]) -> Outcome {
     // The parse alone is PreprocessSpec::from_json; call it directly as well.
     let direct = PreprocessSpec::from_json(&json["preprocess"], &m.observation)
         .map_err(|e| e.to_string())?;
-    assert_eq!(direct, spec, "PreprocessSpec::from_json disagrees with Manifest");
+    assert_eq!(
+        direct, spec,
+        "PreprocessSpec::from_json disagrees with Manifest"
+    );
     let dir = &raw_policy().dir;
     let mut pre = Preprocessor::new(dir, &m).map_err(no_oom)?;
     // Raw inputs as a robot would give them: one mid-grey frame per required camera at
@@ -299,7 +296,11 @@ pub fn onnx_graph(data: &[u8]) -> Outcome {
     let hidden_name = (flags & 2 != 0)
         .then(|| {
             let nodes = &model.graph.as_ref()?.node;
-            nodes.get(node % nodes.len().max(1))?.output.first().cloned()
+            nodes
+                .get(node % nodes.len().max(1))?
+                .output
+                .first()
+                .cloned()
         })
         .flatten();
     let result = graph::prepare_step(
@@ -316,7 +317,10 @@ pub fn onnx_graph(data: &[u8]) -> Outcome {
                 panic!("external data outside the policy directory was read into the step graph")
             }
             Err(graph::GraphError::Io { path, .. }) => {
-                panic!("external data outside the policy directory was opened: {}", path.display())
+                panic!(
+                    "external data outside the policy directory was opened: {}",
+                    path.display()
+                )
             }
             _ => {}
         }
@@ -391,7 +395,8 @@ pub fn tensor_files(data: &[u8]) -> Outcome {
     for specs in [&tiny, &raw_specs] {
         match Observation::load(&path, specs) {
             Ok(o) => {
-                o.check(specs).expect("a loaded observation passes its own check");
+                o.check(specs)
+                    .expect("a loaded observation passes its own check");
                 check_observation(&o);
                 accepted = true;
                 out.push("observation ok".into());
@@ -428,7 +433,13 @@ fn cli_patch(t: &failpatch::tensor_file::F32Tensor) -> String {
     };
     let mut patched = vec![0.0; rows * dim];
     let mut action = vec![0.0; rows * a];
-    match patcher.patch(&t.values, rows, dim, Some(&mut action[..]), Some(&mut patched)) {
+    match patcher.patch(
+        &t.values,
+        rows,
+        dim,
+        Some(&mut action[..]),
+        Some(&mut patched),
+    ) {
         Ok(_) => {
             if t.values.iter().all(|x| x.is_finite()) {
                 assert_finite("patch of the hidden file: v", &action);
@@ -554,8 +565,11 @@ fn tokenizer_dir() -> &'static Path {
     static DIR: OnceLock<std::path::PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = scratch_sub("tokenizer-policy");
-        std::fs::copy(raw_policy().dir.join("policy.json"), dir.join("policy.json"))
-            .expect("copy policy.json");
+        std::fs::copy(
+            raw_policy().dir.join("policy.json"),
+            dir.join("policy.json"),
+        )
+        .expect("copy policy.json");
         dir
     })
 }
@@ -634,7 +648,11 @@ pub fn wire_request(data: &[u8]) -> Outcome {
     let sel = b.u8();
     let header = PatchRequest {
         version: if sel & 1 == 0 { WIRE_VERSION } else { b.u32() },
-        flags: if sel & 2 == 0 { (b.u8() & 1) as u32 } else { b.u32() },
+        flags: if sel & 2 == 0 {
+            (b.u8() & 1) as u32
+        } else {
+            b.u32()
+        },
         seq: b.u64(),
         episode: b.u64(),
         chunk: b.u32(),
@@ -658,7 +676,11 @@ pub fn wire_request(data: &[u8]) -> Outcome {
         .map(|_| if finite { b.finite_f32() } else { b.f32() })
         .collect();
     let want = (header.rows as usize).saturating_mul(header.dim as usize);
-    let payload_len = if fuzz_len < 200 { want } else { want ^ fuzz_len as usize };
+    let payload_len = if fuzz_len < 200 {
+        want
+    } else {
+        want ^ fuzz_len as usize
+    };
     let valid = validate_request(&header, payload_len, d, max_rows).map_err(|e| {
         let _ = e.status();
         e.to_string()
@@ -679,7 +701,14 @@ pub fn wire_request(data: &[u8]) -> Outcome {
     let patcher = slot.as_mut().expect("created");
     let a = dims.action_dim;
     let mut v = vec![0f32; valid.rows * a];
-    let mut z = vec![0f32; if valid.return_hidden { valid.rows * d } else { 0 }];
+    let mut z = vec![
+        0f32;
+        if valid.return_hidden {
+            valid.rows * d
+        } else {
+            0
+        }
+    ];
     match patcher.patch(
         &payload,
         valid.rows,
@@ -732,11 +761,14 @@ unsafe impl<T> Send for Handle<T> {}
 fn c_reb() -> *const c::fp_reb {
     static REB: OnceLock<Mutex<Handle<c::fp_reb>>> = OnceLock::new();
     lock(REB.get_or_init(|| {
-        let path = std::ffi::CString::new(small_reb_path().to_str().expect("utf-8"))
-            .expect("path");
+        let path = std::ffi::CString::new(small_reb_path().to_str().expect("utf-8")).expect("path");
         let mut out = std::ptr::null_mut();
         let s = unsafe { c::fp_reb_load(path.as_ptr(), &mut out) };
-        assert_eq!(s, c::fp_status::FP_STATUS_OK, "fp_reb_load of the small REB");
+        assert_eq!(
+            s,
+            c::fp_status::FP_STATUS_OK,
+            "fp_reb_load of the small REB"
+        );
         Mutex::new(Handle(out))
     }))
     .0
@@ -748,7 +780,11 @@ fn c_policy() -> &'static Mutex<Handle<c::fp_policy>> {
         let dir = std::ffi::CString::new(raw_policy().dir.to_str().expect("utf-8")).expect("dir");
         let mut out = std::ptr::null_mut();
         let s = unsafe { c::fp_policy_load(dir.as_ptr(), std::ptr::null(), &mut out) };
-        assert_eq!(s, c::fp_status::FP_STATUS_OK, "fp_policy_load of the raw policy");
+        assert_eq!(
+            s,
+            c::fp_status::FP_STATUS_OK,
+            "fp_policy_load of the raw policy"
+        );
         Mutex::new(Handle(out))
     })
 }
@@ -809,9 +845,7 @@ fn ffi_patcher_options(b: &mut Bytes<'_>) -> Outcome {
         }
     }
     let mut patcher = std::ptr::null_mut();
-    let s = unsafe {
-        c::fp_patcher_new_with_options(c_reb(), raw.as_ptr().cast(), &mut patcher)
-    };
+    let s = unsafe { c::fp_patcher_new_with_options(c_reb(), raw.as_ptr().cast(), &mut patcher) };
     status_ok("fp_patcher_new_with_options", s)?;
     let result = ffi_patch(patcher, b);
     unsafe { c::fp_patcher_free(patcher) };
@@ -844,9 +878,17 @@ fn ffi_patch(patcher: *mut c::fp_patcher, b: &mut Bytes<'_>) -> Outcome {
             hidden.as_ptr(),
             rows,
             dim,
-            if action_len > 0 { v.as_mut_ptr() } else { std::ptr::null_mut() },
+            if action_len > 0 {
+                v.as_mut_ptr()
+            } else {
+                std::ptr::null_mut()
+            },
             action_len,
-            if hidden_len > 0 { z.as_mut_ptr() } else { std::ptr::null_mut() },
+            if hidden_len > 0 {
+                z.as_mut_ptr()
+            } else {
+                std::ptr::null_mut()
+            },
             hidden_len,
             &mut info,
         )
@@ -886,7 +928,10 @@ fn ffi_reb_info(b: &mut Bytes<'_>) -> Outcome {
     // Nothing past struct_size may be written.
     let bytes = unsafe { std::slice::from_raw_parts(buf.as_ptr().cast::<u8>(), 256) };
     if let Some(i) = bytes[size.max(8)..].iter().position(|&x| x != 0) {
-        panic!("fp_reb_info wrote byte {} past struct_size {size}", size.max(8) + i);
+        panic!(
+            "fp_reb_info wrote byte {} past struct_size {size}",
+            size.max(8) + i
+        );
     }
     let mut dims = c::fp_reb_dims {
         hidden_dim: 0,
@@ -905,7 +950,9 @@ fn ffi_reb_file(b: &mut Bytes<'_>) -> Outcome {
     std::fs::write(&path, b.rest()).map_err(|e| e.to_string())?;
     let cpath = std::ffi::CString::new(path.to_str().expect("utf-8")).expect("path");
     let mut reb = std::ptr::null_mut();
-    status_ok("fp_reb_load", unsafe { c::fp_reb_load(cpath.as_ptr(), &mut reb) })?;
+    status_ok("fp_reb_load", unsafe {
+        c::fp_reb_load(cpath.as_ptr(), &mut reb)
+    })?;
     let mut dims = c::fp_reb_dims {
         hidden_dim: 0,
         expert_dim: 0,
@@ -914,7 +961,9 @@ fn ffi_reb_file(b: &mut Bytes<'_>) -> Outcome {
     };
     let r = status_ok("fp_reb_dims", unsafe { c::fp_reb_dims(reb, &mut dims) }).and_then(|()| {
         let mut patcher = std::ptr::null_mut();
-        status_ok("fp_patcher_new", unsafe { c::fp_patcher_new(reb, 2, &mut patcher) })?;
+        status_ok("fp_patcher_new", unsafe {
+            c::fp_patcher_new(reb, 2, &mut patcher)
+        })?;
         let hidden = finite_hidden(2, dims.hidden_dim, sel as u32);
         let mut v = vec![0f32; 2 * dims.action_dim];
         let s = unsafe {
@@ -923,7 +972,11 @@ fn ffi_reb_file(b: &mut Bytes<'_>) -> Outcome {
                 hidden.as_ptr(),
                 2,
                 dims.hidden_dim,
-                if v.is_empty() { std::ptr::null_mut() } else { v.as_mut_ptr() },
+                if v.is_empty() {
+                    std::ptr::null_mut()
+                } else {
+                    v.as_mut_ptr()
+                },
                 v.len(),
                 std::ptr::null_mut(),
                 0,
@@ -1001,9 +1054,14 @@ fn ffi_raw_observation(b: &mut Bytes<'_>) -> Outcome {
             c::fp_raw_observation_prompt(raw, text.as_mut_ptr().cast(), capacity, &mut len)
         });
         if p.is_ok() && capacity > 0 {
-            assert!(len < capacity, "prompt length {len} does not fit capacity {capacity}");
+            assert!(
+                len < capacity,
+                "prompt length {len} does not fit capacity {capacity}"
+            );
         }
-        status_ok("fp_raw_observation_check", unsafe { c::fp_raw_observation_check(raw) })?;
+        status_ok("fp_raw_observation_check", unsafe {
+            c::fp_raw_observation_check(raw)
+        })?;
         image?;
         if sel & 128 != 0 {
             let policy = lock(c_policy());
@@ -1086,7 +1144,11 @@ fn ffi_policy_infer(b: &mut Bytes<'_>) -> Outcome {
             // Finite values (the inference must then be finite or an error).
             for x in data.chunks_exact_mut(4) {
                 let v = f32::from_le_bytes([x[0], x[1], x[2], x[3]]);
-                let v = if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.5 };
+                let v = if v.is_finite() {
+                    v.clamp(-1.0, 1.0)
+                } else {
+                    0.5
+                };
                 x.copy_from_slice(&v.to_le_bytes());
             }
         }
@@ -1104,7 +1166,11 @@ fn ffi_policy_infer(b: &mut Bytes<'_>) -> Outcome {
         .map(|i| c::fp_tensor {
             name: names[i].as_ptr(),
             dtype: meta[i].0,
-            shape: if shapes[i].is_empty() { std::ptr::null() } else { shapes[i].as_ptr() },
+            shape: if shapes[i].is_empty() {
+                std::ptr::null()
+            } else {
+                shapes[i].as_ptr()
+            },
             rank: shapes[i].len(),
             data: if buffers[i].is_empty() {
                 std::ptr::null()

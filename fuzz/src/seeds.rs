@@ -20,10 +20,18 @@ pub fn maybe_write(target: &str) {
     std::fs::create_dir_all(dir).expect("create the seed dir");
     let seeds = seeds(target);
     for (name, bytes) in &seeds {
-        assert!(bytes.len() <= 100 * 1024, "seed {target}/{name} is {} bytes", bytes.len());
+        assert!(
+            bytes.len() <= 100 * 1024,
+            "seed {target}/{name} is {} bytes",
+            bytes.len()
+        );
         std::fs::write(dir.join(name), bytes).expect("write a seed");
     }
-    eprintln!("wrote {} seeds for {target} to {}", seeds.len(), dir.display());
+    eprintln!(
+        "wrote {} seeds for {target} to {}",
+        seeds.len(),
+        dir.display()
+    );
     std::process::exit(0);
 }
 
@@ -33,9 +41,11 @@ pub fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
     let mut add = |name: &str, bytes: Vec<u8>| out.push((name.to_string(), bytes));
     match target {
         "reb_load" => {
-            for (name, dtype) in
-                [("f32", WeightDtype::F32), ("bf16", WeightDtype::BF16), ("f16", WeightDtype::F16)]
-            {
+            for (name, dtype) in [
+                ("f32", WeightDtype::F32),
+                ("bf16", WeightDtype::BF16),
+                ("f16", WeightDtype::F16),
+            ] {
                 let o = failpatch::reb::InitOptions {
                     dtype,
                     ..small_reb_options()
@@ -70,13 +80,22 @@ pub fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
                 n.remove("formula");
                 n.remove("eps");
             }
-            add("raw-policy-v1.json", serde_json::to_vec_pretty(&v).expect("json"));
-            add("minimal-v1.json", serde_json::to_vec(&minimal_manifest()).expect("json"));
+            add(
+                "raw-policy-v1.json",
+                serde_json::to_vec_pretty(&v).expect("json"),
+            );
+            add(
+                "minimal-v1.json",
+                serde_json::to_vec(&minimal_manifest()).expect("json"),
+            );
             let mut m = minimal_manifest();
             m["version"] = json!(2);
             m["norm"]["formula"] = json!("lerobot");
             m["norm"]["eps"] = json!(1e-6);
-            add("minimal-v2-lerobot.json", serde_json::to_vec(&m).expect("json"));
+            add(
+                "minimal-v2-lerobot.json",
+                serde_json::to_vec(&m).expect("json"),
+            );
         }
         "preprocess_spec" => {
             let text = std::fs::read(raw_policy().dir.join("policy.json")).expect("policy.json");
@@ -115,15 +134,26 @@ pub fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
                 v
             };
             add("matmul-add.bin", head(16, 4, 1, 0, tiny_step(false, false)));
-            add("matmul-add-hidden-named.bin", head(16, 4, 3, 0, tiny_step(false, false)));
-            add("external-weight.bin", head(16, 4, 1, 0, tiny_step(true, false)));
-            add("external-overrides.bin", head(16, 4, 1 | 4 | 8 | 16, 0, tiny_step(true, false)));
+            add(
+                "matmul-add-hidden-named.bin",
+                head(16, 4, 3, 0, tiny_step(false, false)),
+            );
+            add(
+                "external-weight.bin",
+                head(16, 4, 1, 0, tiny_step(true, false)),
+            );
+            add(
+                "external-overrides.bin",
+                head(16, 4, 1 | 4 | 8 | 16, 0, tiny_step(true, false)),
+            );
             add("cast-cumsum.bin", head(16, 4, 0, 1, tiny_step(false, true)));
             add("reb-export.bin", head(16, 4, 0, 0, reb_onnx()));
         }
         "tensor_files" => {
             let f32s = |n: usize| -> Vec<u8> {
-                (0..n).flat_map(|i| (i as f32 * 0.25 - 1.0).to_le_bytes()).collect()
+                (0..n)
+                    .flat_map(|i| (i as f32 * 0.25 - 1.0).to_le_bytes())
+                    .collect()
             };
             let hidden = f32s(32);
             let noise = f32s(8);
@@ -175,29 +205,62 @@ pub fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
         "png_camera" => {
             let case = &raw_policy().case;
             let mut v = vec![0u8];
-            v.extend(png_bytes(case.width as u32, case.height as u32, png::ColorType::Rgb, png::BitDepth::Eight, &case.frame));
+            v.extend(png_bytes(
+                case.width as u32,
+                case.height as u32,
+                png::ColorType::Rgb,
+                png::BitDepth::Eight,
+                &case.frame,
+            ));
             add("fixture-frame.png.bin", v);
             let small: Vec<u8> = (0..8 * 6 * 3).map(|i| (i * 7) as u8).collect();
             let mut v = vec![0u8];
-            v.extend(png_bytes(8, 6, png::ColorType::Rgb, png::BitDepth::Eight, &small));
+            v.extend(png_bytes(
+                8,
+                6,
+                png::ColorType::Rgb,
+                png::BitDepth::Eight,
+                &small,
+            ));
             add("rgb-8x6.png.bin", v);
             let rgba: Vec<u8> = (0..5 * 5 * 4).map(|i| (i * 3) as u8).collect();
             let mut v = vec![0u8];
-            v.extend(png_bytes(5, 5, png::ColorType::Rgba, png::BitDepth::Eight, &rgba));
+            v.extend(png_bytes(
+                5,
+                5,
+                png::ColorType::Rgba,
+                png::BitDepth::Eight,
+                &rgba,
+            ));
             add("rgba-5x5.png.bin", v);
             let gray16: Vec<u8> = (0..4 * 4 * 2).map(|i| (i * 11) as u8).collect();
             let mut v = vec![0u8];
-            v.extend(png_bytes(4, 4, png::ColorType::Grayscale, png::BitDepth::Sixteen, &gray16));
+            v.extend(png_bytes(
+                4,
+                4,
+                png::ColorType::Grayscale,
+                png::BitDepth::Sixteen,
+                &gray16,
+            ));
             add("gray16-4x4.png.bin", v);
             let rgb16: Vec<u8> = (0..3 * 2 * 6).map(|i| (i * 13) as u8).collect();
             let mut v = vec![0u8];
-            v.extend(png_bytes(3, 2, png::ColorType::Rgb, png::BitDepth::Sixteen, &rgb16));
+            v.extend(png_bytes(
+                3,
+                2,
+                png::ColorType::Rgb,
+                png::BitDepth::Sixteen,
+                &rgb16,
+            ));
             add("rgb16-3x2.png.bin", v);
             // Raw frames for frame_to_model: mode 1, h, w, out_h (u16), out_w (u16).
             let mut v = vec![1u8, 30, 50, 40, 0, 40, 0];
             v.extend((0..30 * 50 * 3).map(|i| (i % 251) as u8));
             add("raw-30x50-to-40x40.bin", v);
-            add("raw-1x200-to-7x9.bin", vec![1u8, 1, 200, 7, 0, 9, 0, 255, 0, 128]);
+            add(
+                "raw-1x200-to-7x9.bin",
+                vec![1u8, 1, 200, 7, 0, 9, 0, 255, 0, 128],
+            );
         }
         "tokenizer_task" => {
             let case = &raw_policy().case;
@@ -256,14 +319,23 @@ pub fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
             v.resize(2 + 128, 0xAA);
             v.extend([2u8, 0, 0, 0]);
             add("patcher-options-default.bin", v);
-            add("patcher-new.bin", vec![1u8, 8, 0, 0, 0, 0, 0, 0, 0, 0, 3, 0, 0, 0]);
+            add(
+                "patcher-new.bin",
+                vec![1u8, 8, 0, 0, 0, 0, 0, 0, 0, 0, 3, 0, 0, 0],
+            );
             add("reb-info.bin", vec![2u8, 64, 0]);
             let mut v = vec![3u8, 0];
             v.extend(crate::common::small_reb_bytes());
             add("reb-file.bin", v);
             add("raw-observation.bin", vec![4u8, 0]);
             add("raw-observation-infer.bin", vec![4u8, 128]);
-            add("raw-observation-fuzzed.bin", vec![4u8, 0x0f, 3, b'c', b'a', b'm', 2, 2, 3, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 2, 0, 0, 128, 63, 0, 0, 0, 64, 4, b't', b'a', b's', b'k', 0, 1]);
+            add(
+                "raw-observation-fuzzed.bin",
+                vec![
+                    4u8, 0x0f, 3, b'c', b'a', b'm', 2, 2, 3, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12,
+                    2, 0, 0, 128, 63, 0, 0, 0, 64, 4, b't', b'a', b's', b'k', 0, 1,
+                ],
+            );
             add("policy-infer.bin", vec![5u8, 4, 0, 0, 0, 0]);
         }
         "plugin_entry" => {
@@ -338,7 +410,11 @@ fn tiny_step(external: bool, cumsum: bool) -> Vec<u8> {
         onnx_proto::node("add".into(), "Add", &["zw", "b"], &["v_t"], vec![]),
     ];
     let mut inputs = vec![onnx_proto::fixed_value_info("z", DataType::Float, &[8, 16])];
-    let mut outputs = vec![onnx_proto::fixed_value_info("v_t", DataType::Float, &[8, 4])];
+    let mut outputs = vec![onnx_proto::fixed_value_info(
+        "v_t",
+        DataType::Float,
+        &[8, 4],
+    )];
     if cumsum {
         nodes.push(onnx_proto::node(
             "cast".into(),
@@ -347,9 +423,23 @@ fn tiny_step(external: bool, cumsum: bool) -> Vec<u8> {
             &["mask64"],
             vec![onnx_proto::attr_int("to", 7)],
         ));
-        nodes.push(onnx_proto::node("cs".into(), "CumSum", &["mask64", "axis"], &["pos"], vec![]));
-        inputs.push(onnx_proto::fixed_value_info("mask", DataType::Bool, &[1, 8]));
-        outputs.push(onnx_proto::fixed_value_info("pos", DataType::Int64, &[1, 8]));
+        nodes.push(onnx_proto::node(
+            "cs".into(),
+            "CumSum",
+            &["mask64", "axis"],
+            &["pos"],
+            vec![],
+        ));
+        inputs.push(onnx_proto::fixed_value_info(
+            "mask",
+            DataType::Bool,
+            &[1, 8],
+        ));
+        outputs.push(onnx_proto::fixed_value_info(
+            "pos",
+            DataType::Int64,
+            &[1, 8],
+        ));
     }
     let mut initializer = vec![wt, b];
     if cumsum {
