@@ -85,6 +85,10 @@ for t in "${targets[@]}"; do
     dict=()
     [ -f "$root/fuzz/dict/$t.dict" ] && dict=(-dict="$root/fuzz/dict/$t.dict")
     before=$(ls "$root/fuzz/artifacts/$t" | wc -l)
+    # Each libFuzzer process makes its own scratch dir (fuzz/src/common.rs); keep them
+    # under one dir per target and remove it afterwards.
+    export FUZZ_TMPDIR="$root/fuzz/target/scratch/$t"
+    mkdir -p "$FUZZ_TMPDIR"
     start=$(date +%s)
     # The fork-mode parent stops after -max_total_time; `timeout` is a backstop.
     set +e
@@ -96,6 +100,7 @@ for t in "${targets[@]}"; do
     rc=$?
     set -e
     took=$(( $(date +%s) - start ))
+    rm -rf "$FUZZ_TMPDIR"
     # Fork mode prints "#EXECS: cov: ... oom/timeout/crash: O/T/C time: ...".
     line=$(grep -E '^#[0-9]+: cov:' "$log" | tail -1 || true)
     execs=$(sed -E 's/^#([0-9]+):.*/\1/' <<<"$line")
