@@ -149,70 +149,70 @@ macro_rules! regression {
 }
 
 regression! {
-    // fails until fixed: fp_patcher_new(reb, 1 << 62): `f32_rows * width` overflows in
+    // was: fp_patcher_new(reb, 1 << 62): `f32_rows * width` overflows in
     // Patcher::with_options (runtime/src/reb/patcher.rs:365), a panic caught as
     // FP_STATUS_PANIC (release builds without overflow checks wrap and succeed).
     ffi_patcher_new_max_rows_2p62: "ffi_structs" / "patcher-new-max-rows-2p62";
-    // fails until fixed: fp_patcher_new(reb, 1 << 40) allocates 128 TiB of scratch in
+    // was: fp_patcher_new(reb, 1 << 40) allocates 128 TiB of scratch in
     // Patcher::with_options (runtime/src/reb/patcher.rs:365, then 376-380): the process
     // aborts.
     ffi_patcher_new_max_rows_2p40: "ffi_structs" / "patcher-new-max-rows-2p40";
-    // fails until fixed: manifest `num_steps` 10^9 is accepted; Chunk::for_manifest
+    // was: manifest `num_steps` 10^9 is accepted; Chunk::for_manifest
     // (runtime/src/policy/mod.rs:137-151) reserves 10^9 routes/probs/timings (abort).
     manifest_num_steps_1e9: "manifest" / "num-steps-1e9.json";
-    // fails until fixed: `observation.x.shape` [2^32, 2^32]: InputSpec::len's product
+    // was: `observation.x.shape` [2^32, 2^32]: InputSpec::len's product
     // overflows (runtime/src/export/manifest.rs:81), a panic (wraps in release).
     manifest_shape_product_overflow: "manifest" / "shape-product-overflow.json";
-    // fails until fixed: `observation.x.shape` [2^40] is accepted; Observation::zeros
+    // was: `observation.x.shape` [2^40] is accepted; Observation::zeros
     // (runtime/src/export/observation.rs:136-151) allocates 4 TiB (abort).
     manifest_shape_2p40: "manifest" / "shape-2p40.json";
-    // fails until fixed: `horizon` 2^40 is accepted; Chunk::for_manifest reserves
+    // was: `horizon` 2^40 is accepted; Chunk::for_manifest reserves
     // horizon * robot dims (runtime/src/policy/mod.rs:137-151, abort).
     manifest_horizon_2p40: "manifest" / "horizon-2p40.json";
-    // fails until fixed: a plugin's finite but huge hidden states (3e38) give +-inf
+    // was: a plugin's finite but huge hidden states (3e38) give +-inf
     // actions returned as OK (runtime/src/policy/mod.rs:526-530: W_v and the flow update
     // are never checked for finiteness).
     plugin_huge_hidden_3e38: "plugin_entry" / "huge-hidden-3e38";
-    // fails until fixed: a 114-byte PNG declaring 3 x 16777215 16-bit pixels makes the
+    // was: a 114-byte PNG declaring 3 x 16777215 16-bit pixels makes the
     // CLI's read_png allocate ~38 GB (cli/src/main.rs:480, no pixel cap). The harness
     // mirrors read_png (private to the binary): move it, with its cap, somewhere public
     // and point harness::read_png_bytes at it.
     png_huge_dimensions: "png_camera" / "huge-dimensions-114b";
-    // fails until fixed: a REB whose router.proj.weight is 3e38 (finite) loads; the
+    // was: a REB whose router.proj.weight is 3e38 (finite) loads; the
     // router's logits overflow and the probabilities are NaN, returned as OK with a
     // silent Null route (runtime/src/reb/patcher.rs route(), no finiteness check on
     // the probabilities; runtime/src/reb/load.rs accepts any finite weight).
     reb_router_weights_3e38: "reb_load" / "router-weights-3e38.reb";
-    // fails until fixed: experts.1.down.weight 3e38: Expert(1)'s v is NaN, returned
+    // was: experts.1.down.weight 3e38: Expert(1)'s v is NaN, returned
     // as OK (runtime/src/reb/patcher.rs patch(): the final Z' and v are not checked).
     reb_expert_down_3e38: "reb_load" / "expert-down-3e38.reb";
-    // fails until fixed: action_proj.weight 3e38: v = +-inf, returned as OK (same).
+    // was: action_proj.weight 3e38: v = +-inf, returned as OK (same).
     reb_action_proj_3e38: "reb_load" / "action-proj-3e38.reb";
-    // fails until fixed: preprocess.state.pad_to 10^9 is accepted; Preprocessor::new
+    // was: preprocess.state.pad_to 10^9 is accepted; Preprocessor::new
     // allocates it (runtime/src/preprocess/mod.rs:161; no cap in
     // runtime/src/export/preprocess_spec.rs count()).
     preprocess_pad_to_1e9: "preprocess_spec" / "pad-to-1e9.json";
-    // fails until fixed: preprocess.state.bins 10^12 is accepted; every prompt loops
+    // was: preprocess.state.bins 10^12 is accepted; every prompt loops
     // 10^12 times in prompt::discretize (runtime/src/preprocess/prompt.rs:27): a hang.
     preprocess_bins_1e12: "preprocess_spec" / "bins-1e12.json";
-    // fails until fixed: preprocess.tokenizer.file "/dev/zero" (absolute, outside the
+    // was: preprocess.tokenizer.file "/dev/zero" (absolute, outside the
     // policy directory) is read until memory runs out (runtime/src/preprocess/mod.rs:136-143,
     // Tokenizer::from_file on dir.join(file)).
     preprocess_tokenizer_dev_zero: "preprocess_spec" / "tokenizer-dev-zero.json";
-    // fails until fixed: a wire request of one row of finite 3e38 values is patched
+    // was: a wire request of one row of finite 3e38 values is patched
     // and answered with NaN v and status 0 (runtime/src/reb/patcher.rs patch(): no
     // check of the final v/Z'; the sidecar, runtime/src/shm/sidecar.rs answer(),
     // sends it as OK).
     wire_huge_finite_payload: "wire_request" / "huge-finite-payload";
-    // fails until fixed: the 96-byte hidden file of shape [2^40, 0] of issue 30: `failpatch
+    // was: the 96-byte hidden file of shape [2^40, 0] of issue 30: `failpatch
     // patch` sizes its patcher from the shape (cli/src/main.rs:745-752 ->
     // Patcher::with_options, runtime/src/reb/patcher.rs:365): 2^40 rows of scratch, abort.
     tensor_hidden_2p40x0: "tensor_files" / "hidden-2p40x0.safetensors";
-    // fails until fixed: an external-data `length` of 10^13 is allocated before
+    // was: an external-data `length` of 10^13 is allocated before
     // anything is read (runtime/src/export/graph.rs:176, `vec![0u8; length as usize]`,
     // no cap and no check against the file's size): abort.
     onnx_external_length_1e13: "onnx_graph" / "external-length-1e13.bin";
-    // fails until fixed: an external-data `location` of ../../../../../../etc/hostname is
+    // was: an external-data `location` of ../../../../../../etc/hostname is
     // opened (runtime/src/export/graph.rs:169, `dir.join(&location)` unchecked): it must
     // be refused as outside the policy directory.
     onnx_external_location_escapes: "onnx_graph" / "external-location-escapes.bin";

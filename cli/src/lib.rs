@@ -5,3 +5,4 @@
 pub mod fma_peak;
 pub mod latency;
 pub mod latency_plot;
+pub mod png_input;

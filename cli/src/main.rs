@@ -506,37 +506,6 @@ fn init_logging() {
         .try_init();
 }
 
-/// An 8-bit PNG as (height, width, channels, HWC bytes); 16-bit samples are cut to 8 and
-/// palettes expanded, other layouts keep their channel count (RGBA is 4).
-fn read_png(path: &Path) -> Result<(usize, usize, usize, Vec<u8>), String> {
-    use failpatch::limits::{open_regular, MAX_IMAGE_PIXELS, MAX_PNG_BYTES};
-    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-    // A regular file of at most MAX_PNG_BYTES (not a FIFO or /dev/zero).
-    let (file, _) = open_regular(path, MAX_PNG_BYTES).map_err(|e| err(&e))?;
-    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
-    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = decoder.read_info().map_err(|e| err(&e))?;
-    // The pixel cap from the header, before anything is decompressed (a 1.2 MB PNG can
-    // inflate to gigabytes).
-    let (width, height) = (reader.info().width as usize, reader.info().height as usize);
-    if width
-        .checked_mul(height)
-        .is_none_or(|p| p > MAX_IMAGE_PIXELS)
-    {
-        return Err(err(&format!(
-            "{width}x{height} is more than the limit of {MAX_IMAGE_PIXELS} pixels"
-        )));
-    }
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| err(&"the image is too large"))?;
-    let mut buf = vec![0u8; size];
-    let info = reader.next_frame(&mut buf).map_err(|e| err(&e))?;
-    buf.truncate(info.buffer_size());
-    let channels = info.color_type.samples();
-    Ok((info.height as usize, info.width as usize, channels, buf))
-}
-
 /// The observation from --image/--state/--task through the manifest's `preprocess` stage.
 fn raw_observation(policy: &Policy, args: &RunArgs) -> Result<Observation, String> {
     let mut pre = policy.preprocessor().map_err(|e| e.to_string())?;
@@ -545,7 +514,7 @@ fn raw_observation(policy: &Policy, args: &RunArgs) -> Result<Observation, Strin
         let (camera, file) = spec
             .split_once('=')
             .ok_or_else(|| format!("--image {spec}: expected CAMERA=frame.png"))?;
-        let (h, w, c, data) = read_png(Path::new(file))?;
+        let (h, w, c, data) = failpatch_cli::png_input::read_png(Path::new(file))?;
         frames.push((camera.to_string(), h, w, c, data));
     }
     let frames: Vec<Frame<'_>> = frames

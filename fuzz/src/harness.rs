@@ -458,24 +458,14 @@ fn raw_manifest() -> &'static Manifest {
 
 // ---------------------------------------------------------------------------------------
 // PNG / camera input: the CLI's `--image CAMERA=frame.png` decode (cli/src/main.rs
-// `read_png`, a private function of the binary: mirrored here line for line), then the
+// `read_png`, in failpatch_cli::png_input), then the
 // frame through the raw test policy's preprocessing (preprocess/mod.rs, image.rs). With
 // byte 0 odd the input is instead a raw frame header (h, w, out_h, out_w) for
 // image::frame_to_model, checked as the preprocessor checks frames.
 
-/// The CLI's read_png on bytes (same crate version, same transformations, no cap).
+/// The CLI's PNG decode on bytes (`failpatch_cli::png_input`, with its pixel cap).
 fn read_png_bytes(bytes: &[u8]) -> Result<(usize, usize, usize, Vec<u8>), String> {
-    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
-    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = decoder.read_info().map_err(|e| e.to_string())?;
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| "the image is too large".to_string())?;
-    let mut buf = vec![0u8; size];
-    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
-    buf.truncate(info.buffer_size());
-    let channels = info.color_type.samples();
-    Ok((info.height as usize, info.width as usize, channels, buf))
+    failpatch_cli::png_input::decode_png(std::io::Cursor::new(bytes))
 }
 
 fn raw_preprocessor() -> &'static Mutex<Preprocessor> {

@@ -95,7 +95,6 @@ impl fp_status {
     }
 }
 
-
 // Every mapping below is exhaustive (no wildcard arm over an error enum): a new error
 // variant does not compile until it has been given a status.
 
