@@ -173,10 +173,13 @@ regression! {
     // actions returned as OK (runtime/src/policy/mod.rs:526-530: W_v and the flow update
     // are never checked for finiteness).
     plugin_huge_hidden_3e38: "plugin_entry" / "huge-hidden-3e38";
+    // was (found by the run after the fixes): a finite but huge normalised action
+    // overflows in the unnormalisation (x * (q99 - q01)) to inf, returned as OK; the
+    // final robot actions are now checked too (runtime/src/policy/mod.rs).
+    plugin_unnormalise_overflow: "plugin_entry" / "unnormalise-overflow";
     // was: a 114-byte PNG declaring 3 x 16777215 16-bit pixels makes the
     // CLI's read_png allocate ~38 GB (cli/src/main.rs:480, no pixel cap). The harness
-    // mirrors read_png (private to the binary): move it, with its cap, somewhere public
-    // and point harness::read_png_bytes at it.
+    // now decodes with failpatch_cli::png_input, the CLI's own decode and pixel cap.
     png_huge_dimensions: "png_camera" / "huge-dimensions-114b";
     // was: a REB whose router.proj.weight is 3e38 (finite) loads; the
     // router's logits overflow and the probabilities are NaN, returned as OK with a

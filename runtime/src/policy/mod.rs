@@ -620,7 +620,7 @@ impl Policy {
         }
 
         // One pass over the final x: a NaN/Inf from the graph or an overflow in the loop
-        // is an error, never OK (the unnormalisation keeps finite values finite).
+        // is an error, never OK.
         if let Some((index, &value)) = self.x.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(PolicyError::NonFiniteOutput { index, value });
         }
@@ -635,6 +635,16 @@ impl Policy {
                     _ => x,
                 });
             }
+        }
+        // And over the robot actions: the unnormalisation of a huge finite x can
+        // overflow (x * (q99 - q01)).
+        if let Some((index, &value)) = chunk
+            .actions
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !v.is_finite())
+        {
+            return Err(PolicyError::NonFiniteOutput { index, value });
         }
         chunk.actions_normalized.clear();
         chunk.actions_normalized.extend_from_slice(&self.x);
