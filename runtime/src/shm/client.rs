@@ -306,39 +306,16 @@ impl ShmClient {
         };
         self.last_round_trip = start.elapsed();
         let h = *response.user_header();
-        let answer = Answer {
-            header: &h,
-            payload: response.payload(),
+        let payload = response.payload();
+        let patch = check_response(
+            &h,
+            payload,
             seq,
             rows,
-            dim: self.dim,
-        };
-        answer.read(deadline_at, deadline, action_out, hidden_out)
-    }
-}
-
-/// A response as received, with what the request asked for.
-struct Answer<'a> {
-    header: &'a PatchResponse,
-    payload: &'a [f32],
-    seq: u64,
-    rows: usize,
-    dim: usize,
-}
-
-impl Answer<'_> {
-    /// Checks the response, then the clock (an answer read after `deadline_at` is a
-    /// timeout and writes nothing), then copies the payload out.
-    fn read(
-        &self,
-        deadline_at: Instant,
-        deadline: Duration,
-        action_out: &mut [f32],
-        hidden_out: Option<&mut [f32]>,
-    ) -> Result<ShmPatch, ShmError> {
-        let (h, payload, seq, rows, dim) =
-            (self.header, self.payload, self.seq, self.rows, self.dim);
-        let patch = check_response(h, payload, seq, rows, dim, action_out.len(), &hidden_out)?;
+            self.dim,
+            action_out.len(),
+            &hidden_out,
+        )?;
         // The last look at the clock: past it nothing is written. What remains after it
         // is the copy of v (and Z'), a few microseconds.
         if Instant::now() > deadline_at {
