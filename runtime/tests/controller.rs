@@ -7,32 +7,14 @@ use failpatch::controller::ControllerError;
 use failpatch::controller::{Controller, ControllerOptions, Lead, TickStatus};
 use failpatch::policy::{Noise, Policy, TensorData};
 use failpatch::rt::{RtError, ThreadPlacement};
-use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use std::time::{Duration, Instant};
 
 #[path = "common/caps.rs"]
 mod caps;
+#[path = "common/small_policy.rs"]
+mod small;
 
-fn small_policy(dir: &std::path::Path) -> Policy {
-    let options = TestPolicyOptions::small();
-    write_test_policy(dir, &options).unwrap();
-    Policy::load(dir, BackendKind::Tract).unwrap()
-}
-
-fn fill(obs: &mut failpatch::policy::Observation) {
-    for t in &mut obs.tensors {
-        if let TensorData::F32(v) = &mut t.data {
-            v.iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = ((i % 17) as f32 - 8.0) / 8.0);
-        }
-        if let TensorData::I64(v) = &mut t.data {
-            v.iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = (i as i64 * 7) % 256);
-        }
-    }
-}
+use small::{fill, small_policy};
 
 #[test]
 fn ticks_follow_the_chunks_and_replan_on_time() {

@@ -5,16 +5,20 @@
 
 use failpatch::backend::BackendKind;
 use failpatch::controller::{Controller, ControllerOptions, Lead, TickStatus};
-use failpatch::policy::{Noise, Policy, TensorData};
+use failpatch::policy::{Noise, Policy};
 use failpatch::reb::{
     reb_bytes, InitOptions, PatchError, Patcher, PatcherError, PatcherOptions, Reb, RouteMode,
     WeightDtype,
 };
 use failpatch::status::fp_status;
-use failpatch_testkit::{write_test_policy, TestPolicyOptions};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
+
+#[path = "common/small_policy.rs"]
+mod small;
+
+use small::{fill, fill_with_tokens, small_policy};
 
 const D: usize = 64;
 const ROWS: usize = 8;
@@ -177,29 +181,6 @@ fn absurd_patcher_sizes_are_refused_before_allocating() {
     assert!(Patcher::new(reb, failpatch::reb::MAX_PATCH_ROWS).is_ok());
 }
 
-fn small_policy(dir: &std::path::Path) -> Policy {
-    write_test_policy(dir, &TestPolicyOptions::small()).unwrap();
-    Policy::load(dir, BackendKind::Tract).unwrap()
-}
-
-/// Fills an observation; `tokens` is added to every token id (an id far beyond the
-/// vocabulary when huge).
-fn fill(obs: &mut failpatch::policy::Observation, tokens: i64) {
-    for t in &mut obs.tensors {
-        match &mut t.data {
-            TensorData::F32(v) => v
-                .iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = ((i % 17) as f32 - 8.0) / 8.0),
-            TensorData::I64(v) => v
-                .iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = (i as i64 * 7) % 256 + tokens),
-            _ => {}
-        }
-    }
-}
-
 #[test]
 fn observations_pushed_from_another_thread_while_one_ticks_are_served_intact() {
     let dir = tempfile::tempdir().unwrap();
@@ -214,7 +195,7 @@ fn observations_pushed_from_another_thread_while_one_ticks_are_served_intact() {
     };
     let mut controller = Controller::new(policy, None, options).unwrap();
     let mut observation = controller.observation_template().clone();
-    fill(&mut observation, 0);
+    fill(&mut observation);
     // Every chunk this run can produce: one per seed.
     let chunks: Vec<Vec<f32>> = (0..64)
         .map(|k| {
@@ -234,7 +215,7 @@ fn observations_pushed_from_another_thread_while_one_ticks_are_served_intact() {
             while !stop.load(Ordering::Relaxed) {
                 pusher
                     .try_push_observation(|o| {
-                        fill(o, 0);
+                        fill(o);
                         Ok::<(), ()>(())
                     })
                     .unwrap();
@@ -286,7 +267,9 @@ fn a_bad_observation_fails_one_inference_and_the_next_good_one_is_served() {
     let mut controller = Controller::new(policy, None, options).unwrap();
     // Token ids far beyond the vocabulary: tract's Gather used to panic on the worker
     // thread, which then died silently.
-    controller.push_observation(|o| fill(o, 1 << 40)).unwrap();
+    controller
+        .push_observation(|o| fill_with_tokens(o, 1 << 40))
+        .unwrap();
     assert!(!controller.wait_ready(Duration::from_secs(30)));
     let stats = controller.stats();
     assert_eq!(stats.errors, 1, "{stats:?}");
@@ -297,7 +280,7 @@ fn a_bad_observation_fails_one_inference_and_the_next_good_one_is_served() {
     assert_ne!(error.status, fp_status::FP_STATUS_OK);
     assert!(controller.take_inference_error().is_none(), "reported once");
 
-    controller.push_observation(|o| fill(o, 0)).unwrap();
+    controller.push_observation(fill).unwrap();
     assert!(
         controller.wait_ready(Duration::from_secs(30)),
         "a good observation after a bad one is served"
